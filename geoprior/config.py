@@ -1,0 +1,92 @@
+"""Configurations as data: one frozen dataclass per component, nested in :class:`GeoUniPSConfig`."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+__all__ = ["AggregatorConfig", "DPTConfig", "BranchConfig", "DecoderConfig", "GeoUniPSConfig"]
+
+
+@dataclass(frozen=True)
+class AggregatorConfig:
+    """Alternating-attention transformer (VGGT aggregator or the light aggregator)."""
+
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 4
+    second_axis: Literal["global", "light"] = "global"
+    tokenizer: Literal["dinov2", "conv"] = "dinov2"
+    tokenizer_depth: int = 24
+    tokenizer_heads: int | None = None
+    patch_size: int = 14
+    img_size: int = 518
+    qk_norm: bool = True
+    rope_freq: float = 100.0
+    init_values: float = 0.01
+
+
+@dataclass(frozen=True)
+class DPTConfig:
+    """Feature-only DPT projector; ``layer_indices`` pick the aggregator layers it reads."""
+
+    features: int = 128
+    out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024)
+    layer_indices: tuple[int, int, int, int] = (4, 11, 17, 23)
+    down_ratio: int = 2
+    frames_chunk_size: int = 8
+
+
+@dataclass(frozen=True)
+class BranchConfig:
+    """A feature branch: aggregator tokens -> DPT map. ``frame_only`` skips global attention."""
+
+    aggregator: AggregatorConfig = field(default_factory=AggregatorConfig)
+    dpt: DPTConfig = field(default_factory=DPTConfig)
+    frame_only: bool = False
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """SDM-UniPS-style pixel decoder.
+
+    ``scales``: "dual" (base pass on the GLC, fine pass conditioned on the base normal; official) or
+    "single" (fine pass only). ``embedding`` of the raw observations: "mlp" (3->32->256, official),
+    "pixel" (one linear layer on the pixel's RGB) or "patch" (one linear layer on a ``patch_size``²
+    RGB neighbourhood).
+    """
+
+    scales: Literal["dual", "single"] = "dual"
+    embedding: Literal["mlp", "pixel", "patch"] = "mlp"
+    patch_size: int = 21
+    embed_dim: int = 256
+    upsample_dim: int = 256
+    aggregate_dim: int = 384
+    num_heads: int = 8
+    dim_feedforward: int = 1024
+    pma_feedforward: int = 512
+    dropout: float = 0.1
+
+
+@dataclass(frozen=True)
+class GeoUniPSConfig:
+    """The whole model. Either branch may be None (encoder ablations), not both."""
+
+    geometry: BranchConfig | None = field(default_factory=BranchConfig)
+    light: BranchConfig | None = field(
+        default_factory=lambda: BranchConfig(
+            AggregatorConfig(depth=12, second_axis="light", tokenizer="conv"),
+            DPTConfig(layer_indices=(2, 5, 8, 11)),
+        )
+    )
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    encoder_resolution: int = 518
+    glc_resolution: int = 256
+    canonical_resolution: int = 256
+    glc_smoothing: bool = True
+    smoothing_sigma: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.geometry is None and self.light is None:
+            raise ValueError("GeoUniPSConfig needs at least one of the geometry and light branches")

@@ -1,0 +1,109 @@
+"""Pixel decoder: GLC + raw observations at sampled pixels -> surface normals (SDM-UniPS style)."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from ..config import DecoderConfig
+from .sampling import gather_pixels, masked_indices, sample_glc, split_into_chunks
+from .stages import GLCAggregation, GLCUpsample, NormalRegressor, unit
+
+__all__ = ["PixelDecoder"]
+
+
+def _observation_embedding(cfg: DecoderConfig, factory: dict) -> nn.Module:
+    if cfg.embedding == "mlp":
+        return nn.Sequential(nn.Linear(3, 32, **factory), nn.LeakyReLU(0.01), nn.Linear(32, cfg.embed_dim, **factory))
+    if cfg.embedding == "pixel":
+        return nn.Linear(3, cfg.embed_dim, **factory)
+    if cfg.embedding == "patch":
+        if cfg.patch_size % 2 == 0:
+            raise ValueError(f"patch embedding needs an odd patch_size, got {cfg.patch_size}")
+        return nn.Linear(3 * cfg.patch_size**2, cfg.embed_dim, **factory)
+    raise ValueError(f"unknown embedding {cfg.embedding!r}; expected 'mlp', 'pixel' or 'patch'")
+
+
+class PixelDecoder(nn.Module):
+    """Dual-scale (official) or single-scale decoder over sampled pixels.
+
+    Base pass (dual only): GLC at the pixel -> set attention over K -> PMA -> attention across the
+    pixels of a chunk -> base normal. Fine pass: embedded observations e, then
+    ``glc_upsample([e, glc]) -> glc_aggregation([e, up]) -> regressor([x, base normal])``.
+    Keys (official names): glc_upsample_base, glc_aggregation_base, regressor_base, glc_upsample,
+    glc_aggregation, regressor, img_embedding.
+    """
+
+    def __init__(self, glc_dim: int, cfg: DecoderConfig = DecoderConfig(), *, device=None, dtype=None) -> None:
+        super().__init__()
+        if cfg.scales not in ("dual", "single"):
+            raise ValueError(f"unknown scales {cfg.scales!r}; expected 'dual' or 'single'")
+        f = {"device": device, "dtype": dtype}
+        common = dict(num_heads=cfg.num_heads, dim_feedforward=cfg.dim_feedforward, dropout=cfg.dropout, **f)
+        agg = dict(common, pma_feedforward=cfg.pma_feedforward)
+        self.cfg = cfg
+        self.glc_dim = glc_dim
+        self.dual = cfg.scales == "dual"
+        if self.dual:
+            self.glc_upsample_base = GLCUpsample(glc_dim, cfg.upsample_dim, **common)
+            self.glc_aggregation_base = GLCAggregation(cfg.upsample_dim, cfg.aggregate_dim, **agg)
+            self.regressor_base = NormalRegressor(cfg.aggregate_dim, cfg.aggregate_dim, **common)
+        self.glc_upsample = GLCUpsample(cfg.embed_dim + glc_dim, cfg.upsample_dim, **common)
+        self.glc_aggregation = GLCAggregation(cfg.embed_dim + cfg.upsample_dim, cfg.aggregate_dim, **agg)
+        self.regressor = NormalRegressor(cfg.aggregate_dim + (3 if self.dual else 0), cfg.aggregate_dim, **common)
+        self.img_embedding = _observation_embedding(cfg, f)
+
+    @property
+    def observation_patch(self) -> int:
+        return self.cfg.patch_size if self.cfg.embedding == "patch" else 1
+
+    def decode_features(self, glc_ids: Tensor, observations: Tensor) -> dict[str, Tensor]:
+        """Normals of G pixel sets of N pixels each.
+
+        Shapes: glc_ids [G, N, K, C_glc], observations [G, N, K, C_obs] -> dict of [G, N, 3]:
+        ``normal`` (unit), ``fine_raw`` and, for the dual decoder, ``base`` (unit) and ``base_raw``.
+        """
+        G, N, K = glc_ids.shape[:3]
+        glc = glc_ids.reshape(G * N, K, -1)
+        out: dict[str, Tensor] = {}
+        if self.dual:
+            x = self.glc_aggregation_base(self.glc_upsample_base(glc))
+            out["base_raw"] = self.regressor_base(x.view(G, N, -1))
+            out["base"] = unit(out["base_raw"])
+        e = self.img_embedding(observations.reshape(G * N, K, -1))
+        up = self.glc_upsample(torch.cat((e, glc), dim=-1))
+        x = self.glc_aggregation(torch.cat((e, up), dim=-1)).view(G, N, -1)
+        if self.dual:
+            x = torch.cat((x, out["base"]), dim=-1)
+        out["fine_raw"] = self.regressor(x)
+        out["normal"] = unit(out["fine_raw"])
+        return out
+
+    def decode_pixels(self, glc: Tensor, images: Tensor, ids: Tensor) -> dict[str, Tensor]:
+        """One pixel set of one stack. glc [K, C, h, w] (smoothed), images [K, 3, Hd, Wd], ids [N] -> dict of [N, 3]."""
+        H, W = images.shape[-2:]
+        out = self.decode_features(sample_glc(glc, ids, H, W)[None],
+                                   gather_pixels(images, ids, self.observation_patch)[None])
+        return {k: v[0] for k, v in out.items()}
+
+    def forward(self, glc: Tensor, images: Tensor, mask: Tensor, *, pixel_samples: int = 10000,
+                generator: torch.Generator | None = None,
+                chunks: Sequence[Sequence[Tensor]] | None = None) -> Tensor:
+        """Normals on the decoder grid, chunk by chunk.
+
+        Shapes: glc [B, K, C, h, w] (smoothed), images [B, K, 3, Hd, Wd] (unmasked observations),
+        mask [B, 1, Hd, Wd] -> unit normals [B, 3, Hd, Wd], exact zeros outside the mask.
+        ``chunks[b]`` (flat pixel indices) replaces the random split of stack b.
+        """
+        B, K, _, H, W = images.shape
+        normals = images.new_zeros(B, H * W, 3)
+        for b in range(B):
+            if chunks is not None:
+                parts = [torch.as_tensor(c, device=images.device, dtype=torch.long) for c in chunks[b]]
+            else:
+                parts = split_into_chunks(masked_indices(mask[b, 0]), pixel_samples, generator)
+            for ids in parts:
+                if len(ids):
+                    normals[b, ids] = self.decode_pixels(glc[b], images[b], ids)["normal"].to(normals.dtype)
+        return normals.permute(0, 2, 1).reshape(B, 3, H, W)

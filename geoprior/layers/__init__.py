@@ -1,0 +1,13 @@
+"""Paper-agnostic building blocks, one concept per module."""
+from .attention import Attention
+from .axis_attention import AttentionAxis, AxisAttentionBlock, from_sequences, to_sequences
+from .block import Block
+from .patch_embed import ConvPatchEmbed
+from .rope import RotaryPositionEmbedding2D, patch_positions
+from .set_attention import PMA, SAB, AggregationBlock, CommunicationBlock, MultiHeadAttentionBlock
+
+__all__ = [
+    "Attention", "AttentionAxis", "AxisAttentionBlock", "Block", "ConvPatchEmbed", "RotaryPositionEmbedding2D",
+    "patch_positions", "to_sequences", "from_sequences", "MultiHeadAttentionBlock", "SAB", "PMA",
+    "CommunicationBlock", "AggregationBlock",
+]

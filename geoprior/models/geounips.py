@@ -1,0 +1,182 @@
+"""GeoUniPS: geometry + light branches -> global lighting context -> pixel decoder -> normals."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..branches import GeometryBranch, LightBranch
+from ..config import GeoUniPSConfig
+from ..context import build_glc, smooth_glc, smoothing_kernel_size
+from ..decoder import PixelDecoder
+from .presets import get_config
+
+__all__ = ["GeoUniPS"]
+
+# Our module path -> official checkpoint prefix; state_dict() speaks the official names, in the official order.
+_OFFICIAL_NAMES = (
+    ("geometry.backbone.", "aggregator."),
+    ("light.backbone.", "light_aggregator."),
+    ("geometry.projector.", "geometric_extractor."),
+    ("light.projector.", "photometric_extractor."),
+    ("decoder.", ""),
+)
+
+
+def _to_official(key: str) -> tuple[int, str]:
+    for rank, (ours, official) in enumerate(_OFFICIAL_NAMES):
+        if key.startswith(ours):
+            return rank, official + key[len(ours):]
+    return len(_OFFICIAL_NAMES), key
+
+
+def _from_official(key: str) -> str:
+    if key.startswith(tuple(ours for ours, _ in _OFFICIAL_NAMES)):
+        return key
+    for ours, official in _OFFICIAL_NAMES[:-1]:
+        if key.startswith(official):
+            return ours + key[len(official):]
+    return "decoder." + key
+
+
+def _state_dict_hook(module: nn.Module, state_dict: dict, prefix: str, local_metadata) -> None:
+    items = list(state_dict.items())
+    state_dict.clear()
+    ranked = []
+    for i, (k, v) in enumerate(items):
+        rank, name = _to_official(k[len(prefix):]) if k.startswith(prefix) else (-1, k[len(prefix):])
+        ranked.append((rank, i, (prefix + name) if k.startswith(prefix) else k, v))
+    for _, _, k, v in sorted(ranked, key=lambda r: (r[0], r[1])):
+        state_dict[k] = v
+
+
+def _load_hook(module, state_dict, prefix, local_metadata, strict, missing, unexpected, errors) -> None:
+    for k in [k for k in state_dict if k.startswith(prefix)]:
+        state_dict[prefix + _from_official(k[len(prefix):])] = state_dict.pop(k)
+
+
+def _as_generator(generator: torch.Generator | int | None) -> torch.Generator | None:
+    if isinstance(generator, int):
+        return torch.Generator().manual_seed(generator)
+    return generator
+
+
+class GeoUniPS(nn.Module):
+    """Universal photometric stereo with a frozen geometric prior.
+
+    ``state_dict()`` / ``load_state_dict()`` use the official checkpoint names (``aggregator.*``,
+    ``light_aggregator.*``, ``geometric_extractor.*``, ``photometric_extractor.*``, decoder modules at the
+    top level); the module tree itself reads ``geometry``, ``light``, ``decoder``.
+    """
+
+    def __init__(self, config: GeoUniPSConfig = GeoUniPSConfig(), *, device=None, dtype=None) -> None:
+        super().__init__()
+        self.config = config
+        f = {"device": device, "dtype": dtype}
+        self.geometry = GeometryBranch.from_config(config.geometry, **f) if config.geometry else None
+        self.light = LightBranch.from_config(config.light, **f) if config.light else None
+        glc_dim = sum(b.out_channels for b in self.branches)
+        self.decoder = PixelDecoder(glc_dim, config.decoder, **f)
+        self.register_state_dict_post_hook(_state_dict_hook)
+        self.register_load_state_dict_pre_hook(_load_hook)
+
+    # ----------------------------------------------------------------- construction
+    @property
+    def branches(self) -> list[nn.Module]:
+        return [b for b in (self.geometry, self.light) if b is not None]
+
+    @classmethod
+    def from_preset(cls, name: str = "paper", *, device=None, dtype=None) -> "GeoUniPS":
+        """Fresh weights for a named preset (see :func:`geoprior.list_presets`); works on ``meta``."""
+        return cls(get_config(name), device=device, dtype=dtype)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, config: str | GeoUniPSConfig = "paper", *, device=None,
+                        dtype=None) -> "GeoUniPS":
+        """Official ``ckpt.pytmodel`` (keys may carry ``module.``) or our ``.safetensors``, loaded strictly."""
+        from ..checkpoint import filter_geounips_official, load_strict, read_state_dict
+
+        sd = filter_geounips_official(read_state_dict(path))
+        model = cls(get_config(config))
+        load_strict(model, sd, source=str(path))
+        return model.to(device=device, dtype=dtype).eval()
+
+    # ----------------------------------------------------------------- inference
+    @staticmethod
+    def _check_inputs(images: Tensor, mask: Tensor | None) -> Tensor:
+        if images.ndim != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be [B, K, 3, H, W], got {tuple(images.shape)}")
+        if not images.is_floating_point():
+            raise TypeError(f"images must be floating point (max-normalised), got {images.dtype}")
+        B, _, _, H, W = images.shape
+        if mask is None:
+            return images.new_ones(B, 1, H, W)
+        if mask.shape != (B, 1, H, W):
+            raise ValueError(f"mask must be [B, 1, H, W] = {[B, 1, H, W]}, got {list(mask.shape)}")
+        return mask.to(images.dtype)
+
+    def encode(self, images: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Global lighting context before smoothing.
+
+        images [B, K, 3, H, W], mask [B, 1, H, W] -> GLC [B, K, C, g, g] (g = glc_resolution, C = 256
+        for the paper: geometry channels first). Images are masked and resized to encoder_resolution².
+        """
+        mask = self._check_inputs(images, mask)
+        B, K, _, H, W = images.shape
+        r = self.config.encoder_resolution
+        x = (images * mask[:, None]).flatten(0, 1)
+        x = F.interpolate(x, size=(r, r), mode="bilinear", align_corners=False).unflatten(0, (B, K))
+        return build_glc([branch(x) for branch in self.branches], self.config.glc_resolution)
+
+    def decode(self, glc: Tensor, images: Tensor, mask: Tensor | None = None, *,
+               decoder_resolution: int | None = None, canonical_resolution: int | None = None,
+               pixel_samples: int = 10000, generator: torch.Generator | int | None = None,
+               chunks: Sequence[Sequence[Tensor]] | Sequence[Tensor] | None = None) -> Tensor:
+        """Normals from a context (:meth:`encode`) and the unmasked observations.
+
+        glc [B, K, C, g, g], images [B, K, 3, H, W], mask [B, 1, H, W] -> unit normals [B, 3, Hd, Hd]
+        (zeros outside the mask). The decoder grid is square, Hd = ``decoder_resolution`` (default H).
+        ``chunks``: flat indices into the Hd×Hd grid replacing the random split (a list per stack, or one
+        list when B = 1); ``generator`` (or an int seed) drives the random split.
+        """
+        mask = self._check_inputs(images, mask)
+        B, K, _, H, W = images.shape
+        Hd = int(decoder_resolution or H)
+        obs = F.interpolate(images.flatten(0, 1), size=(Hd, Hd), mode="bilinear", align_corners=False)
+        mask_dec = F.interpolate(mask, size=(Hd, Hd), mode="nearest")
+        if self.config.glc_smoothing:
+            canon = int(canonical_resolution or self.config.canonical_resolution)
+            glc = smooth_glc(glc, smoothing_kernel_size(Hd, canon), self.config.smoothing_sigma)
+        if chunks is not None and len(chunks) and isinstance(chunks[0], Tensor) and chunks[0].ndim == 1 and B == 1:
+            chunks = [chunks]
+        return self.decoder(glc, obs.unflatten(0, (B, K)), mask_dec, pixel_samples=pixel_samples,
+                            generator=_as_generator(generator), chunks=chunks)
+
+    def forward(self, images: Tensor, mask: Tensor | None = None, *, decoder_resolution: int | None = None,
+                pixel_samples: int = 10000, generator: torch.Generator | int | None = None,
+                chunks: Sequence[Sequence[Tensor]] | Sequence[Tensor] | None = None,
+                canonical_resolution: int | None = None, num_images: Sequence[int] | Tensor | None = None) -> Tensor:
+        """images [B, K, 3, H, W] (max-normalised), mask [B, 1, H, W] -> unit normals [B, 3, Hd, Hd].
+
+        ``num_images[b]`` < K marks images ``num_images[b]:`` of stack b as padding: they are excluded
+        from every attention (each such stack runs on its valid images alone).
+        """
+        mask = self._check_inputs(images, mask)
+        K = images.shape[1]
+        kw = dict(decoder_resolution=decoder_resolution or images.shape[-2], pixel_samples=pixel_samples,
+                  canonical_resolution=canonical_resolution)
+        if num_images is not None:
+            counts = [int(n) for n in torch.as_tensor(num_images).flatten()]
+            if len(counts) != images.shape[0] or any(not 1 <= n <= K for n in counts):
+                raise ValueError(f"num_images must give 1..{K} per stack, got {counts}")
+            if any(n < K for n in counts):
+                gen = _as_generator(generator)
+                return torch.cat([
+                    self(images[b:b + 1, :n], mask[b:b + 1], generator=gen,
+                         chunks=None if chunks is None else [chunks[b]], **kw)
+                    for b, n in enumerate(counts)])
+        glc = self.encode(images, mask)
+        return self.decode(glc, images, mask, generator=generator, chunks=chunks, **kw)
