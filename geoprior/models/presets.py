@@ -51,3 +51,16 @@ register_preset("light_only", replace(PAPER, geometry=None))
 register_preset("paper_single_pixel", replace(PAPER, decoder=DecoderConfig(scales="single", embedding="pixel")))
 register_preset("paper_dual_pixel", replace(PAPER, decoder=DecoderConfig(embedding="pixel")))
 register_preset("paper_dual_patch21", replace(PAPER, decoder=DecoderConfig(embedding="patch", patch_size=21)))
+
+# A few-hundred-thousand-parameter model for unit tests, demos and CPU training runs.
+_MICRO_AGG = dict(embed_dim=32, num_heads=2, img_size=112)
+_MICRO_DPT = dict(features=16, out_channels=(8, 16, 32, 32))
+register_preset("micro", GeoUniPSConfig(
+    geometry=BranchConfig(AggregatorConfig(depth=2, tokenizer_depth=1, **_MICRO_AGG),
+                          DPTConfig(layer_indices=(0, 0, 1, 1), **_MICRO_DPT)),
+    light=BranchConfig(AggregatorConfig(depth=2, second_axis="light", tokenizer="conv", **_MICRO_AGG),
+                       DPTConfig(layer_indices=(0, 0, 1, 1), **_MICRO_DPT)),
+    decoder=DecoderConfig(embed_dim=32, upsample_dim=32, aggregate_dim=48, num_heads=4, dim_feedforward=64,
+                          pma_feedforward=64),
+    encoder_resolution=112, glc_resolution=64, canonical_resolution=64,
+))

@@ -1,0 +1,338 @@
+"""Readers for photometric-stereo objects on disk (see shared spec ``datasets.md``).
+
+Every reader returns a :class:`PSObject` and only reads: nothing is modified, moved or deleted. All images of an
+object must share their size and bit depth; a mismatch raises ``ValueError`` naming the offending file.
+
+Frames: normals and light directions are x right, y up, z toward the camera (DiLiGenT convention).
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from geoprior.io.images import (
+    IMAGE_EXTENSIONS,
+    PathLike,
+    decode_normal_map,
+    read_image,
+    read_image_native,
+    read_mask,
+)
+
+__all__ = [
+    "PSObject",
+    "detect_format",
+    "read_diligent",
+    "read_image_folder",
+    "read_luces",
+    "read_object",
+    "read_ps_folder",
+]
+
+_logger = logging.getLogger(__name__)
+
+# Files that live next to the images but are never images of the stack.
+_RESERVED_NAMES = frozenset(
+    name.lower()
+    for name in (
+        "mask.png", "gt_normal.png", "Normal_gt.png", "normal.png", "normals.png", "normal.tif",
+        "tiled.png", "error.png", "baseColor.tif", "roughness.tif", "metal.tif", "depth.exr",
+    )
+)
+
+
+@dataclass
+class PSObject:
+    """One photometric-stereo object.
+
+    images: [K, H, W, 3] float32 RGB; integer files divided by 255/65535 (in [0, 1]), float files as stored.
+    mask: [H, W] bool or None. normal_gt: [H, W, 3] float32 unit normals (0 where unknown) or None.
+    light_dirs: [K, 3] unit vectors or None. light_intensities: [K, 3] per-channel (R, G, B) scale or None.
+    files: the K image paths, in stack order. bit_depth: 8, 16 or 32 (float). meta: format-specific extras.
+    """
+
+    name: str
+    images: np.ndarray
+    mask: np.ndarray | None = None
+    normal_gt: np.ndarray | None = None
+    light_dirs: np.ndarray | None = None
+    light_intensities: np.ndarray | None = None
+    files: list[Path] = field(default_factory=list)
+    bit_depth: int = 8
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.images.ndim != 4 or self.images.shape[3] != 3:
+            raise ValueError(f"{self.name}: images must be [K, H, W, 3], got {self.images.shape}")
+        K, H, W, _ = self.images.shape
+        if self.files and len(self.files) != K:
+            raise ValueError(f"{self.name}: {len(self.files)} files for {K} images")
+        if self.mask is not None and self.mask.shape != (H, W):
+            raise ValueError(f"{self.name}: mask is {self.mask.shape}, images are {(H, W)}")
+        if self.normal_gt is not None and self.normal_gt.shape != (H, W, 3):
+            raise ValueError(f"{self.name}: normal_gt is {self.normal_gt.shape}, images are {(H, W)}")
+        for label, value in (("light_dirs", self.light_dirs), ("light_intensities", self.light_intensities)):
+            if value is not None and value.shape != (K, 3):
+                raise ValueError(f"{self.name}: {label} is {value.shape}, expected {(K, 3)}")
+
+    @property
+    def num_images(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(H, W)."""
+        return self.images.shape[1], self.images.shape[2]
+
+
+# ----------------------------------------------------------------------------------------------------- helpers
+
+
+def _natural_key(path: Path) -> list[Any]:
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
+
+
+def _is_image(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS and not path.name.startswith(".")
+
+
+def _require_dir(path: PathLike) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such folder")
+    if not path.is_dir():
+        raise ValueError(f"{path}: not a folder")
+    return path
+
+
+def _read_stack(files: Sequence[Path], folder: Path) -> tuple[np.ndarray, int]:
+    """Read images into [K, H, W, 3] float32; every file must match the first one's size and bit depth."""
+    if not files:
+        raise ValueError(f"{folder}: no images found")
+    first = read_image(files[0])
+    H, W, _ = first.pixels.shape
+    stack = np.empty((len(files), H, W, 3), np.float32)
+    stack[0] = first.pixels
+    for k, file in enumerate(files[1:], start=1):
+        image = read_image(file)
+        if image.pixels.shape != (H, W, 3):
+            raise ValueError(f"{file}: size {image.pixels.shape[:2]} differs from {files[0].name}'s {(H, W)}")
+        if image.bit_depth != first.bit_depth:
+            raise ValueError(f"{file}: bit depth {image.bit_depth} differs from {files[0].name}'s {first.bit_depth}")
+        stack[k] = image.pixels
+    return stack, first.bit_depth
+
+
+def _read_matrix(path: Path, num_rows: int) -> np.ndarray:
+    """Whitespace/comma separated text -> float32 [num_rows, 3]."""
+    text = path.read_text().replace(",", " ")
+    try:
+        values = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
+    except ValueError as err:
+        raise ValueError(f"{path}: not a numeric table ({err})") from err
+    if values.shape != (num_rows, 3):
+        raise ValueError(f"{path}: shape {values.shape}, expected {(num_rows, 3)} (one row per image)")
+    if not np.isfinite(values).all():
+        raise ValueError(f"{path}: holds NaN/Inf")
+    return values.astype(np.float32)
+
+
+def _optional_mask(path: Path, size: tuple[int, int]) -> np.ndarray | None:
+    if not path.is_file():
+        return None
+    mask = read_mask(path)
+    if mask.shape != size:
+        raise ValueError(f"{path}: mask size {mask.shape} differs from the images' {size}")
+    return mask
+
+
+def _read_normal_file(path: Path, size: tuple[int, int], encoding: Literal["unit", "diligent"]) -> np.ndarray:
+    image = read_image_native(path)
+    if image.pixels.shape[:2] != size:
+        raise ValueError(f"{path}: normal map size {image.pixels.shape[:2]} differs from the images' {size}")
+    if image.bit_depth == 32:
+        return image.pixels
+    return decode_normal_map(image.pixels, image.bit_depth, encoding)
+
+
+def _read_normal_mat(path: Path, size: tuple[int, int]) -> np.ndarray | None:
+    """DiLiGenT ``Normal_gt.mat`` (variable ``Normal_gt``) -> float32 [H, W, 3]; None if scipy is missing."""
+    try:
+        from scipy.io import loadmat  # optional dependency
+    except ImportError:
+        return None
+    try:
+        normals = loadmat(str(path))["Normal_gt"]
+    except (KeyError, ValueError, OSError, NotImplementedError) as err:
+        raise ValueError(f"{path}: cannot read variable 'Normal_gt' ({err})") from err
+    if normals.shape != (*size, 3):
+        raise ValueError(f"{path}: Normal_gt is {normals.shape}, expected {(*size, 3)}")
+    return np.nan_to_num(normals.astype(np.float32))
+
+
+# ----------------------------------------------------------------------------------------------------- readers
+
+
+def read_ps_folder(path: PathLike, *, prefix: str = "L") -> PSObject:
+    """Read an SDM-UniPS/GeoUniPS object folder (``X.data/``).
+
+    Images: files named ``{prefix}*`` with a real image suffix (``IMAGE_EXTENSIONS``, any case), sorted by name
+    (the official ``L*[!.txt]`` glob also took ``L07.tiff.bak`` and dropped names ending in '.', 't' or 'x').
+    Optional ``mask.png``; optional GT ``gt_normal.png`` (decoded 2v/max - 1) or ``Normal_gt.png`` (DiLiGenT's
+    v/128 - 1); optional ``light_directions.txt`` / ``light_intensities.txt``.
+    """
+    folder = _require_dir(path)
+    files = sorted(p for p in folder.iterdir() if p.name.startswith(prefix) and _is_image(p))
+    files = [p for p in files if p.name.lower() not in _RESERVED_NAMES]
+    images, bit_depth = _read_stack(files, folder)
+    size = images.shape[1:3]
+    normal_gt = None
+    for name, encoding in (("gt_normal.png", "unit"), ("Normal_gt.png", "diligent")):
+        if (folder / name).is_file():
+            normal_gt = _read_normal_file(folder / name, size, encoding)
+            break
+    lights = {
+        key: _read_matrix(folder / name, len(files)) if (folder / name).is_file() else None
+        for key, name in (("dirs", "light_directions.txt"), ("intensities", "light_intensities.txt"))
+    }
+    return PSObject(
+        name=folder.name.removesuffix(".data"),
+        images=images,
+        mask=_optional_mask(folder / "mask.png", size),
+        normal_gt=normal_gt,
+        light_dirs=lights["dirs"],
+        light_intensities=lights["intensities"],
+        files=files,
+        bit_depth=bit_depth,
+    )
+
+
+def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"] = "auto") -> PSObject:
+    """Read a DiLiGenT object folder ``pmsData/<obj>PNG`` (spec datasets.md 1.1).
+
+    Images in ``filenames.txt`` order (16-bit RGB, /65535); ``light_directions.txt`` [K, 3] as given;
+    ``light_intensities.txt`` [K, 3] with columns R, G, B; ``mask.png``. GT normals from ``Normal_gt.mat`` when
+    scipy is installed (``normal_source="auto"``/``"mat"``), else ``Normal_gt.png`` decoded as v/128 - 1.
+    """
+    folder = _require_dir(path)
+    list_file = folder / "filenames.txt"
+    if not list_file.is_file():
+        raise FileNotFoundError(f"{list_file}: missing (not a DiLiGenT object folder?)")
+    names = [line.strip() for line in list_file.read_text().splitlines() if line.strip()]
+    files = [folder / name for name in names]
+    for file in files:
+        if not file.is_file():
+            raise FileNotFoundError(f"{file}: listed in {list_file.name} but missing")
+    images, bit_depth = _read_stack(files, folder)
+    size = images.shape[1:3]
+    light_dirs = _read_matrix(folder / "light_directions.txt", len(files))
+    intensities_file = folder / "light_intensities.txt"
+    intensities = _read_matrix(intensities_file, len(files)) if intensities_file.is_file() else None
+
+    if normal_source not in ("auto", "mat", "png"):
+        raise ValueError(f"normal_source must be 'auto', 'mat' or 'png', got {normal_source!r}")
+    mat_file, png_file = folder / "Normal_gt.mat", folder / "Normal_gt.png"
+    normal_gt, normal_file = None, None
+    if normal_source != "png" and mat_file.is_file():
+        normal_gt = _read_normal_mat(mat_file, size)
+        normal_file = mat_file.name if normal_gt is not None else None
+    if normal_gt is None and normal_source == "mat":
+        if mat_file.is_file():
+            raise ImportError(f"{mat_file}: reading it needs scipy (pip install scipy)")
+        raise FileNotFoundError(f"{mat_file}: missing")
+    if normal_gt is None and png_file.is_file():
+        normal_gt = _read_normal_file(png_file, size, "diligent")
+        normal_file = png_file.name
+    return PSObject(
+        name=folder.name.removesuffix("PNG"),
+        images=images,
+        mask=_optional_mask(folder / "mask.png", size),
+        normal_gt=normal_gt,
+        light_dirs=light_dirs,
+        light_intensities=intensities,
+        files=files,
+        bit_depth=bit_depth,
+        meta={"normal_file": normal_file},
+    )
+
+
+def _read_led_params(path: Path) -> dict[str, Any]:
+    """LUCES ``led_params.txt``: header line, camera line, then one numeric line per LED (layout unverified)."""
+    lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
+    try:
+        camera = [float(v) for v in lines[1]]
+        leds = [[float(v) for v in line] for line in lines[2:]]
+    except (IndexError, ValueError) as err:
+        raise ValueError(f"{path}: not a LUCES led_params file ({err})") from err
+    return {"camera": camera, "leds": leds}
+
+
+def read_luces(path: PathLike) -> PSObject:
+    """Read a LUCES object folder: ``01.png … 52.png`` (16-bit), ``mask.png``, ``normals.png`` (16-bit, decoded
+    2v/65535 - 1, which is already the DiLiGenT frame) and ``led_params.txt`` (raw numbers in ``meta``; near-field
+    LEDs, so ``light_dirs`` stays None)."""
+    folder = _require_dir(path)
+    files = sorted((p for p in folder.iterdir() if _is_image(p) and p.stem.isdigit()), key=_natural_key)
+    images, bit_depth = _read_stack(files, folder)
+    size = images.shape[1:3]
+    normal_file = folder / "normals.png"
+    params_file = folder / "led_params.txt"
+    return PSObject(
+        name=folder.name,
+        images=images,
+        mask=_optional_mask(folder / "mask.png", size),
+        normal_gt=_read_normal_file(normal_file, size, "unit") if normal_file.is_file() else None,
+        files=files,
+        bit_depth=bit_depth,
+        meta={"led_params": _read_led_params(params_file)} if params_file.is_file() else {},
+    )
+
+
+def read_image_folder(path: PathLike) -> PSObject:
+    """Read every image file of a folder (natural sort; mask/normal/preview names excluded) plus an optional
+    ``mask.png``. No GT, no lights."""
+    folder = _require_dir(path)
+    files = sorted(
+        (p for p in folder.iterdir() if _is_image(p) and p.name.lower() not in _RESERVED_NAMES), key=_natural_key
+    )
+    images, bit_depth = _read_stack(files, folder)
+    return PSObject(
+        name=folder.name,
+        images=images,
+        mask=_optional_mask(folder / "mask.png", images.shape[1:3]),
+        files=files,
+        bit_depth=bit_depth,
+    )
+
+
+def detect_format(path: PathLike) -> Literal["diligent", "luces", "ps_folder", "image_folder"]:
+    """Guess an object folder's format from the files it holds."""
+    folder = _require_dir(path)
+    if (folder / "filenames.txt").is_file() and (folder / "light_directions.txt").is_file():
+        return "diligent"
+    if (folder / "led_params.txt").is_file():
+        return "luces"
+    if folder.name.endswith(".data") or any(p.name.startswith("L") and _is_image(p) for p in folder.iterdir()):
+        return "ps_folder"
+    return "image_folder"
+
+
+def read_object(path: PathLike) -> PSObject:
+    """Read an object folder in whichever supported format it is (see :func:`detect_format`)."""
+    readers = {
+        "diligent": read_diligent,
+        "luces": read_luces,
+        "ps_folder": read_ps_folder,
+        "image_folder": read_image_folder,
+    }
+    kind = detect_format(path)
+    _logger.debug("%s: reading as %s", path, kind)
+    return readers[kind](path)

@@ -1,0 +1,304 @@
+"""geoprior.io.datasets readers and the official preprocessing in geoprior.transforms (synthetic folders)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from geoprior.io import (
+    PSObject,
+    detect_format,
+    read_image_folder,
+    read_luces,
+    read_object,
+    read_ps_folder,
+    write_normal_png,
+)
+from geoprior.transforms import (
+    crop_and_resize,
+    list_official_images,
+    load_official,
+    mask_bounding_crop,
+    max_normalise,
+    uncrop_normals,
+    working_resolution,
+)
+
+H, W = 40, 48
+
+
+def _write_rgb(path: Path, rgb: np.ndarray) -> None:
+    assert cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]))
+
+
+def _ellipse(height: int, width: int, center: tuple[int, int], axes: tuple[int, int]) -> np.ndarray:
+    rows, cols = np.mgrid[:height, :width]
+    return ((rows - center[0]) / axes[0]) ** 2 + ((cols - center[1]) / axes[1]) ** 2 <= 1
+
+
+def _ellipsoid_normals(mask: np.ndarray) -> np.ndarray:
+    rows, cols = np.nonzero(mask)
+    r0, c0 = rows.mean(), cols.mean()
+    y = -(np.arange(mask.shape[0])[:, None] - r0) / (np.ptp(rows) / 2 + 1)
+    x = (np.arange(mask.shape[1])[None, :] - c0) / (np.ptp(cols) / 2 + 1)
+    x, y = np.broadcast_arrays(x, y)
+    z = np.sqrt(np.clip(1 - x**2 - y**2, 0.05, None))
+    normals = np.stack([x, y, z], -1)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    return (normals * mask[..., None]).astype(np.float32)
+
+
+def _make_ps_folder(root: Path, num_images: int = 4, dtype: type = np.uint8) -> tuple[Path, np.ndarray, np.ndarray]:
+    folder = root / "thing.data"
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    top = np.iinfo(dtype).max
+    for k in range(num_images):
+        _write_rgb(folder / f"L{k + 1:02d}.png", rng.integers(1, top, (H, W, 3)).astype(dtype))
+    mask = _ellipse(H, W, (20, 24), (10, 14))
+    assert cv2.imwrite(str(folder / "mask.png"), mask.astype(np.uint8) * 255)
+    normals = _ellipsoid_normals(mask)
+    write_normal_png(folder / "gt_normal.png", normals, 16, mask=mask)
+    return folder, mask, normals
+
+
+def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles between [..., 3] vectors in degrees, via atan2 (accurate near 0, unlike arccos of float32 dots)."""
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+
+
+def _snapshot(folder: Path) -> dict[str, tuple[int, int, str]]:
+    return {
+        str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest())
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+# ----------------------------------------------------------------------------------------------------- readers
+
+
+def test_ps_folder_reads_images_mask_and_gt(tmp_path: Path) -> None:
+    folder, mask, normals = _make_ps_folder(tmp_path)
+    obj = read_ps_folder(folder)
+    assert isinstance(obj, PSObject) and obj.name == "thing"
+    assert obj.images.shape == (4, H, W, 3) and obj.images.dtype == np.float32 and obj.bit_depth == 8
+    assert [p.name for p in obj.files] == ["L01.png", "L02.png", "L03.png", "L04.png"]
+    raw = cv2.imread(str(folder / "L02.png"), cv2.IMREAD_UNCHANGED)[..., ::-1]
+    np.testing.assert_allclose(obj.images[1], raw / 255.0, atol=1e-7)
+    np.testing.assert_array_equal(obj.mask, mask)
+    assert _angles_deg(obj.normal_gt[mask], normals[mask]).max() < 0.01  # 16-bit quantisation
+    assert not obj.normal_gt[~mask].any()
+    assert obj.light_dirs is None and obj.light_intensities is None
+
+
+def test_ps_folder_glob_takes_only_real_images(tmp_path: Path) -> None:
+    folder, _, _ = _make_ps_folder(tmp_path, num_images=2)
+    (folder / "L03.txt").write_text("notes")
+    (folder / "L07.tiff.bak").write_bytes(b"backup")  # the official glob takes this one and crashes
+    (folder / "Lnotes.md").write_text("x")
+    _write_rgb(folder / "L09.PNG", np.full((H, W, 3), 7, np.uint8))  # upper-case suffix is an image
+    _write_rgb(folder / "other.png", np.full((H, W, 3), 7, np.uint8))  # wrong prefix
+    obj = read_ps_folder(folder)
+    assert [p.name for p in obj.files] == ["L01.png", "L02.png", "L09.PNG"]
+    official = [p.name for p in list_official_images(folder)]
+    assert "L07.tiff.bak" in official and "L03.txt" not in official
+
+
+def test_size_mismatch_names_the_file(tmp_path: Path) -> None:
+    folder, _, _ = _make_ps_folder(tmp_path, num_images=2)
+    _write_rgb(folder / "L03.png", np.full((H + 1, W, 3), 9, np.uint8))
+    with pytest.raises(ValueError, match=r"L03\.png.*size"):
+        read_ps_folder(folder)
+
+
+def test_bit_depth_mismatch_names_the_file(tmp_path: Path) -> None:
+    folder, _, _ = _make_ps_folder(tmp_path, num_images=2)
+    _write_rgb(folder / "L03.png", np.full((H, W, 3), 900, np.uint16))
+    with pytest.raises(ValueError, match=r"L03\.png.*bit depth"):
+        read_ps_folder(folder)
+
+
+def test_mask_size_mismatch_and_empty_folder(tmp_path: Path) -> None:
+    folder, _, _ = _make_ps_folder(tmp_path, num_images=1)
+    assert cv2.imwrite(str(folder / "mask.png"), np.full((H, W + 2), 255, np.uint8))
+    with pytest.raises(ValueError, match=r"mask\.png"):
+        read_ps_folder(folder)
+    (tmp_path / "empty.data").mkdir()
+    with pytest.raises(ValueError, match="no images"):
+        read_ps_folder(tmp_path / "empty.data")
+    with pytest.raises(FileNotFoundError):
+        read_ps_folder(tmp_path / "missing.data")
+
+
+def _make_luces(root: Path) -> tuple[Path, np.ndarray]:
+    folder = root / "BALL"
+    folder.mkdir()
+    rng = np.random.default_rng(2)
+    for k in (1, 2, 10):
+        _write_rgb(folder / f"{k:02d}.png", rng.integers(1, 65535, (H, W, 3)).astype(np.uint16))
+    mask = _ellipse(H, W, (20, 24), (10, 10))
+    assert cv2.imwrite(str(folder / "mask.png"), mask.astype(np.uint8) * 255)
+    normals = _ellipsoid_normals(mask)
+    write_normal_png(folder / "normals.png", normals, 16, mask=mask)
+    (folder / "led_params.txt").write_text("header\n3 1536 2048 1000 768 1024 500\n" + "1 2 3 0 0 1 1 1 1 0.5\n" * 3)
+    return folder, normals
+
+
+def test_luces_reader(tmp_path: Path) -> None:
+    folder, normals = _make_luces(tmp_path)
+    obj = read_luces(folder)
+    assert [p.name for p in obj.files] == ["01.png", "02.png", "10.png"]
+    assert obj.bit_depth == 16 and obj.images.shape == (3, H, W, 3)
+    assert obj.light_dirs is None
+    assert obj.meta["led_params"]["camera"][:3] == [3.0, 1536.0, 2048.0]
+    assert len(obj.meta["led_params"]["leds"]) == 3
+    np.testing.assert_allclose(obj.normal_gt, normals, atol=1e-4)
+
+
+def test_image_folder_natural_order(tmp_path: Path) -> None:
+    folder = tmp_path / "scene"
+    folder.mkdir()
+    for k in (10, 2, 1):
+        _write_rgb(folder / f"dir_{k}_mip6.jpg", np.full((H, W, 3), 10 * k, np.uint8))
+    assert cv2.imwrite(str(folder / "mask.png"), np.full((H, W), 255, np.uint8))
+    obj = read_image_folder(folder)
+    assert [p.name for p in obj.files] == ["dir_1_mip6.jpg", "dir_2_mip6.jpg", "dir_10_mip6.jpg"]
+    assert obj.mask is not None and obj.mask.all()
+    assert obj.normal_gt is None
+
+
+def test_read_object_detects_formats(tmp_path: Path) -> None:
+    ps_folder, _, _ = _make_ps_folder(tmp_path)
+    luces, _ = _make_luces(tmp_path)
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    _write_rgb(plain / "a.png", np.full((H, W, 3), 50, np.uint8))
+    diligent = tmp_path / "ballPNG"
+    diligent.mkdir()
+    (diligent / "filenames.txt").write_text("001.png\n")
+    (diligent / "light_directions.txt").write_text("0 0 1\n")
+    assert detect_format(ps_folder) == "ps_folder"
+    assert detect_format(luces) == "luces"
+    assert detect_format(plain) == "image_folder"
+    assert detect_format(diligent) == "diligent"
+    assert read_object(ps_folder).normal_gt is not None
+    assert read_object(plain).num_images == 1
+
+
+def test_readers_never_modify_anything(tmp_path: Path) -> None:
+    ps_folder, _, _ = _make_ps_folder(tmp_path)
+    luces, _ = _make_luces(tmp_path)
+    (ps_folder / "baseColor.tif").write_bytes(b"kept")  # a file the UniPS PS-Wild loader deletes
+    before = _snapshot(tmp_path)
+    read_ps_folder(ps_folder)
+    read_object(ps_folder)
+    read_luces(luces)
+    read_image_folder(ps_folder)
+    load_official(ps_folder, 3, 0)
+    assert _snapshot(tmp_path) == before
+
+
+# ----------------------------------------------------------------------------------------------------- transforms
+
+
+def test_bounding_crop_spec_example() -> None:
+    mask = np.zeros((700, 900), bool)
+    mask[100:400, 200:650] = True  # rows 100-399, cols 200-649
+    roi = mask_bounding_crop(mask, margin=8)
+    assert roi == (17, 482, 192, 657)
+    assert (roi[1] - roi[0], roi[3] - roi[2]) == (465, 465)
+
+
+def test_bounding_crop_quirks() -> None:
+    mask = np.zeros((100, 80), bool)
+    mask[8:50, 20:40] = True  # rowmin - margin == 0: the official `<= 0` test disables cropping
+    assert mask_bounding_crop(mask, margin=8) is None
+    mask[:] = False
+    mask[9:50, 20:40] = True
+    assert mask_bounding_crop(mask, margin=8) == (1, 57, 2, 57)  # row 40 > col 19: cols widened by e = 10
+    mask[:] = False
+    mask[20:80, 10:20] = True  # tall object near the left edge: the column start clamps to 0
+    assert mask_bounding_crop(mask, margin=8) == (12, 87, 0, 52)
+    mask[:] = False
+    mask[20:30, 9:72] = True  # colmax + margin == W is still allowed (<=), and W - colmax - 1 < margin
+    assert mask_bounding_crop(mask, margin=8) == (0, 63, 1, 79)  # e = int(0.5 * 53) = 26
+    with pytest.raises(ValueError, match="empty"):
+        mask_bounding_crop(np.zeros((5, 5), bool))
+
+
+@pytest.mark.parametrize(
+    ("crop", "max_res", "expected"),
+    [((300, 200), 512, 512), ((1100, 900), 512, 512), ((1100, 900), 2048, 1024), ((1600, 10), 768, 768),
+     ((2000, 10), 4096, 1536), ((100, 100), 256, 512)],
+)
+def test_working_resolution(crop: tuple[int, int], max_res: int, expected: int) -> None:
+    assert working_resolution(*crop, max_res=max_res) == expected
+
+
+def test_crop_and_resize_scales_native_types() -> None:
+    images = np.full((2, 30, 40, 3), 65535, np.uint16)
+    images[1] //= 2
+    mask = np.zeros((30, 40), bool)
+    mask[5:25, 10:30] = True
+    resized, mask_out = crop_and_resize(images, mask, (4, 26, 9, 31), 16)
+    assert resized.shape == (2, 16, 16, 3) and resized.dtype == np.float32
+    np.testing.assert_allclose(resized[0], 1.0)
+    np.testing.assert_allclose(resized[1], 32767 / 65535, atol=1e-6)
+    assert mask_out.dtype == bool and mask_out.shape == (16, 16) and mask_out[8, 8] and not mask_out[0, 0]
+    full, ones = crop_and_resize(images[:, :, :, :], None, None, 8)
+    assert full.shape == (2, 8, 8, 3) and ones.all()
+
+
+def test_max_normalise_sets_masked_max_mean_to_one() -> None:
+    rng = np.random.default_rng(3)
+    images = rng.random((3, 8, 8, 3), dtype=np.float32) * np.float32([[[[0.2]]], [[[1.0]]], [[[3.0]]]])
+    mask = np.zeros((8, 8), bool)
+    mask[2:6, 2:6] = True
+    out = max_normalise(images, mask)
+    np.testing.assert_allclose(out.mean(axis=3)[:, mask].max(axis=1), 1.0, atol=1e-5)
+    assert out.max() > 1.0  # pixels outside the mask are scaled too, not clipped
+
+
+def test_uncrop_normals_round_trip() -> None:
+    mask = _ellipse(60, 50, (30, 25), (20, 15))
+    normals = _ellipsoid_normals(mask)
+    roi = (5, 55, 3, 47)
+    small, _ = crop_and_resize(normals[None].astype(np.float32), mask, roi, 64)
+    back = uncrop_normals(small[0], roi, (60, 50))
+    assert back.shape == (60, 50, 3)
+    assert not back[:5].any() and not back[:, :3].any() and not back[55:].any()
+    norms = np.linalg.norm(back, axis=2)
+    valid = norms > 0
+    np.testing.assert_allclose(norms[valid], 1.0, atol=1e-5)
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert _angles_deg(back[inner], normals[inner]).mean() < 1.0
+
+
+def test_load_official_without_mask_or_gt_uses_whole_image(tmp_path: Path) -> None:
+    folder = tmp_path / "bare.data"
+    folder.mkdir()
+    rng = np.random.default_rng(4)
+    for k in range(3):
+        _write_rgb(folder / f"L{k}.png", rng.integers(1, 255, (H, W, 3)).astype(np.uint8))
+    data = load_official(folder, None, 0)
+    assert data.roi == (0, H, 0, W) and data.mask.all() and data.mask.shape == (512, 512)
+    assert data.order.tolist() == [0, 1, 2]
+    assert not data.normal_gt.any() and data.normal_gt.shape == (H, W, 3)
+
+
+def test_load_official_rng_stream_matches_official_order(tmp_path: Path) -> None:
+    folder, _, _ = _make_ps_folder(tmp_path, num_images=5)
+    rng = np.random.RandomState(11)
+    data = load_official(folder, 3, rng)
+    reference = np.random.RandomState(11)
+    expected_order = reference.permutation(5)[:3]
+    reference.rand(3)  # the official loader draws and discards rand(N)
+    assert data.order.tolist() == expected_order.tolist()
+    assert rng.rand() == reference.rand()  # the caller's stream continues exactly where the official one would
+    assert data.roi == mask_bounding_crop(read_ps_folder(folder).mask, 8) == (0, 40, 2, 46)
