@@ -27,7 +27,7 @@ def test_fixture_vggt_aggregator(case):
     images = _frames(folder, case, s["H"], s["W"], s["S"])
     idx = t[f"{case}/token_subset_idx"]
     with torch.no_grad():
-        dino = agg.patch_embed(((images - agg._mean) / agg._std).flatten(0, 1))
+        dino = agg.patch_embed(agg.standardize(images).flatten(0, 1))
         layers = agg(images)
     assert agg.patch_start_idx == s["patch_start_idx"] and len(layers) == s["num_layers"]
     torch.testing.assert_close(dino[:, idx[5:] - 5], t[f"{case}/dino_patchtokens_subset"], rtol=0, atol=1e-4)

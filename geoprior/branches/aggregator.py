@@ -75,13 +75,18 @@ class Aggregator(nn.Module):
         second = nn.ModuleList(
             AxisAttentionBlock(embed_dim, num_heads, axis=second_axis, **block_kwargs) for _ in range(depth))
         setattr(self, f"{second_axis}_blocks", second)
-        self.register_buffer("_mean", torch.tensor(IMAGENET_MEAN, device=device).view(1, 1, 3, 1, 1), persistent=False)
-        self.register_buffer("_std", torch.tensor(IMAGENET_STD, device=device).view(1, 1, 3, 1, 1), persistent=False)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
         nn.init.normal_(self.camera_token, std=1e-6)
         nn.init.normal_(self.register_token, std=1e-6)
+
+    @staticmethod
+    def standardize(images: Tensor) -> Tensor:
+        """ImageNet mean/std standardisation of [..., 3, H, W] images (constants, not state)."""
+        mean = torch.tensor(IMAGENET_MEAN, device=images.device, dtype=images.dtype).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, device=images.device, dtype=images.dtype).view(3, 1, 1)
+        return (images - mean) / std
 
     @property
     def second_blocks(self) -> nn.ModuleList:
@@ -105,7 +110,7 @@ class Aggregator(nn.Module):
         wanted = list(range(self.depth)) if layers is None else [int(i) for i in layers]
         if any(not 0 <= i < self.depth for i in wanted):
             raise ValueError(f"layer indices {wanted} out of range for depth {self.depth}")
-        x = ((images - self._mean.to(images.dtype)) / self._std.to(images.dtype)).flatten(0, 1)
+        x = self.standardize(images).flatten(0, 1)
         patches = self.patch_embed(x).unflatten(0, (B, K))  # [B, K, Np, C]
         tokens = torch.cat((self._special_tokens(B, K, patches.dtype), patches), dim=2)
         P = tokens.shape[2]
