@@ -4,11 +4,12 @@ from .checkpoint import CheckpointError, load_strict, read_state_dict
 from .config import AggregatorConfig, BranchConfig, DecoderConfig, DPTConfig, GeoUniPSConfig
 from .decoder import PixelDecoder
 from .models import GeoUniPS, get_config, list_presets, register_preset
+from .predict import Predictor
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "GeoUniPS", "GeometryBranch", "LightBranch", "PixelDecoder", "FeatureBranch", "TokenBackbone", "Aggregator",
+    "GeoUniPS", "Predictor", "GeometryBranch", "LightBranch", "PixelDecoder", "FeatureBranch", "TokenBackbone", "Aggregator",
     "DinoV2", "DPTHead", "GeoUniPSConfig", "AggregatorConfig", "BranchConfig", "DPTConfig", "DecoderConfig",
     "get_config", "list_presets", "register_preset", "CheckpointError", "load_strict", "read_state_dict",
 ]

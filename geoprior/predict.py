@@ -1,0 +1,410 @@
+"""Predictor: images in memory -> full-frame unit normals, owning all pre- and post-processing.
+
+Numpy at the edges, torch in the middle (spec geounips.md 6.2-6.3):
+
+1. validate the stack (N x H x W x 3[+alpha], uint8 / uint16 / float, one size and one type) and the mask;
+2. pick the image subset (``max_images``, seeded like the official ``permutation(N)[:max_images]``);
+3. official square crop around the mask with a margin, resize (cubic, native type) to h x h, per-image max
+   normalisation; a rectangular region *without a mask* is padded to a square instead of squashed;
+4. the network, either on the whole h x h grid or in the official "scalable" polyphase mode (m x m tiles of
+   ``tile_size``, each the whole field of view, so network memory does not grow with h);
+5. back to the roi size (cubic), renormalise, paste into the full frame.
+
+Normals are in the DiLiGenT frame: x right, y up, z toward the camera.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from geoprior.transforms import (
+    Roi,
+    crop_and_resize,
+    mask_bounding_crop,
+    max_normalise,
+    uncrop_normals,
+)
+
+__all__ = ["Prediction", "Predictor", "PreparedImages", "prepare_images", "select_images", "working_size"]
+
+_logger = logging.getLogger(__name__)
+
+Rectangular = Literal["auto", "pad", "squash"]
+
+_FLOAT_TYPES = (np.float16, np.float32, np.float64)
+
+
+# ----------------------------------------------------------------------------------------------- numpy helpers
+
+
+def select_images(num_images: int, max_images: int | None, seed: int = 0) -> np.ndarray:
+    """Indices of the images to use, [K] int64.
+
+    ``max_images`` None: all images in their given order. Otherwise the official draw
+    ``RandomState(seed).permutation(num_images)[:max_images]`` (random subset *and* order; the first index becomes
+    the reference frame), so the same seed reproduces ``np.random.seed(seed)`` before the official loader.
+    """
+    if num_images < 1:
+        raise ValueError(f"need at least one image, got {num_images}")
+    if max_images is None:
+        return np.arange(num_images, dtype=np.int64)
+    if isinstance(max_images, bool) or int(max_images) != max_images or max_images < 1:
+        raise ValueError(f"max_images must be a positive integer or None, got {max_images!r}")
+    order = np.random.RandomState(seed).permutation(num_images)[: int(max_images)]
+    return order.astype(np.int64)
+
+
+def working_size(crop_h: int, crop_w: int, max_res: int = 512, tile_size: int = 512, *,
+                 scalable: bool = False) -> int:
+    """Square working resolution h for a crop of crop_h x crop_w pixels.
+
+    Official rule with 512 = ``tile_size``: floor(max(crop_h, crop_w) / tile) * tile, capped at ``max_res``, raised
+    to at least ``tile`` (so h >= tile even when ``max_res`` < tile). In scalable mode h is also floored to a
+    multiple of ``tile`` (the official code asserts it instead).
+    """
+    if tile_size < 1 or max_res < 1:
+        raise ValueError(f"tile_size and max_res must be positive, got {tile_size} and {max_res}")
+    size = min((max(crop_h, crop_w) // tile_size) * tile_size, max_res)
+    if scalable:
+        size = (size // tile_size) * tile_size
+    return max(size, tile_size)
+
+
+def _split_alpha(image: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2), None
+    if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
+        raise ValueError(f"image {k}: expected [H, W, 3] (or [H, W, 4] with alpha), got shape {image.shape}")
+    if image.shape[2] == 1:
+        return np.repeat(image, 3, axis=2), None
+    if image.shape[2] == 4:
+        return image[:, :, :3], image[:, :, 3] > 0
+    return image, None
+
+
+def _check_stack(images: np.ndarray | Sequence[np.ndarray]) -> tuple[list[np.ndarray], np.ndarray | None]:
+    """Validate N images -> (list of [H, W, 3] arrays in uint8/uint16/float32, AND of their alphas or None)."""
+    if isinstance(images, np.ndarray) and images.ndim in (2, 3) and not (images.ndim == 3 and images.shape[2] > 4):
+        raise ValueError(f"images must be N x H x W x 3 (a stack or a list), got one array of shape {images.shape}")
+    stack = list(images)
+    if not stack:
+        raise ValueError("no images: need at least one N x H x W x 3 image")
+    out: list[np.ndarray] = []
+    alpha: np.ndarray | None = None
+    first_dtype = np.asarray(stack[0]).dtype
+    for k, raw in enumerate(stack):
+        image = np.asarray(raw)
+        if image.dtype != first_dtype:
+            raise ValueError(f"mixed bit depths: image {k} is {image.dtype}, image 0 is {first_dtype}")
+        if image.dtype not in (np.uint8, np.uint16) and image.dtype not in _FLOAT_TYPES:
+            raise TypeError(f"image {k}: unsupported pixel type {image.dtype} (expected uint8, uint16 or float)")
+        rgb, a = _split_alpha(image, k)
+        if out and rgb.shape[:2] != out[0].shape[:2]:
+            raise ValueError(f"images of different sizes: image {k} is {rgb.shape[:2]}, image 0 is {out[0].shape[:2]}")
+        if rgb.dtype in _FLOAT_TYPES:
+            rgb = rgb.astype(np.float32, copy=False)
+            if not np.isfinite(rgb).all():
+                raise ValueError(f"image {k} holds {int((~np.isfinite(rgb)).sum())} NaN/Inf values")
+        if a is not None:
+            alpha = a if alpha is None else alpha & a
+        out.append(np.ascontiguousarray(rgb))
+    black = [k for k, im in enumerate(out) if not im.any()]
+    if black:
+        raise ValueError(f"all-black images (every pixel 0): {black}")
+    return out, alpha
+
+
+def _check_mask(mask: np.ndarray | None, alpha: np.ndarray | None, size: tuple[int, int]) -> np.ndarray | None:
+    if mask is None:
+        if alpha is not None and not alpha.any():
+            raise ValueError("the images' alpha channels leave no pixel (the alpha mask is all zero)")
+        return alpha
+    mask = np.asarray(mask)
+    if mask.ndim == 3:
+        mask = mask[:, :, 0]
+    if mask.shape != size:
+        raise ValueError(f"mask is {mask.shape}, images are {size}")
+    if mask.dtype in _FLOAT_TYPES and not np.isfinite(mask).all():
+        raise ValueError("mask holds NaN/Inf values")
+    mask = mask > 0
+    if not mask.any():
+        raise ValueError("mask is all zero: no pixel to reconstruct")
+    return mask
+
+
+@dataclass
+class PreparedImages:
+    """The network's view of one object (everything numpy).
+
+    images: [K, h, h, 3] float32, cropped, resized and max-normalised (not masked). mask: [h, h] bool.
+    indices: [K] int64 into the caller's list, in stack order (index 0 is the reference frame).
+    roi: (r_s, r_e, c_s, c_e) in original pixels, end exclusive. pad: (top, bottom, left, right) zero padding
+    that made the roi square before resizing (all 0 when the roi was squashed). full_hw: (H, W).
+    input_mask: the caller's mask [H, W] bool (or the alpha mask), None if there was none.
+    """
+
+    images: np.ndarray
+    mask: np.ndarray
+    indices: np.ndarray
+    roi: Roi
+    pad: tuple[int, int, int, int]
+    full_hw: tuple[int, int]
+    input_mask: np.ndarray | None
+    seed: int
+    max_images: int | None
+
+    @property
+    def size(self) -> int:
+        """Working resolution h."""
+        return int(self.images.shape[1])
+
+
+def prepare_images(
+    images: np.ndarray | Sequence[np.ndarray],
+    mask: np.ndarray | None = None,
+    *,
+    max_images: int | None = None,
+    seed: int = 0,
+    margin: int = 8,
+    max_res: int = 512,
+    tile_size: int = 512,
+    scalable: bool = False,
+    rectangular: Rectangular = "auto",
+) -> PreparedImages:
+    """Official preprocessing of an in-memory stack (see the module docstring).
+
+    images: N x [H, W, 3] (or [H, W, 4]: alpha > 0 gives the mask when ``mask`` is None), uint8 / uint16 (resized in
+    that type, then divided by 255 / 65535) or float (as is, linear). mask: [H, W] (> 0 is object) or None.
+    ``rectangular``: what to do with a non-square region: "squash" resizes it to h x h (official), "pad" pads it
+    with zeros (outside the mask) to a square first, "auto" pads only when there is no mask (with a mask the
+    official crop is kept bit-exact, including its squash of border crops).
+    """
+    if rectangular not in ("auto", "pad", "squash"):
+        raise ValueError(f"rectangular must be 'auto', 'pad' or 'squash', got {rectangular!r}")
+    stack, alpha = _check_stack(images)
+    H, W = stack[0].shape[:2]
+    full_mask = _check_mask(mask, alpha, (H, W))
+    indices = select_images(len(stack), max_images, seed)
+    chosen = [stack[i] for i in indices]
+
+    roi = mask_bounding_crop(full_mask, margin) if full_mask is not None else None
+    roi = roi if roi is not None else (0, H, 0, W)
+    r_s, r_e, c_s, c_e = roi
+    crop_h, crop_w = r_e - r_s, c_e - c_s
+    pad_square = crop_h != crop_w and (rectangular == "pad" or (rectangular == "auto" and full_mask is None))
+    pad = (0, 0, 0, 0)
+    if pad_square:
+        side = max(crop_h, crop_w)
+        top, left = (side - crop_h) // 2, (side - crop_w) // 2
+        pad = (top, side - crop_h - top, left, side - crop_w - left)
+        widths = ((pad[0], pad[1]), (pad[2], pad[3]), (0, 0))
+        chosen = [np.pad(im[r_s:r_e, c_s:c_e], widths) for im in chosen]
+        crop_mask = np.ones((crop_h, crop_w), bool) if full_mask is None else full_mask[r_s:r_e, c_s:c_e]
+        small_mask_src: np.ndarray | None = np.pad(crop_mask, widths[:2])
+        size = working_size(side, side, max_res, tile_size, scalable=scalable)
+        small, small_mask = crop_and_resize(chosen, small_mask_src, None, size)
+    else:
+        size = working_size(crop_h, crop_w, max_res, tile_size, scalable=scalable)
+        small, small_mask = crop_and_resize(chosen, full_mask, roi, size)
+    if not small_mask.any():
+        raise ValueError(f"the mask vanishes at the working resolution {size} (object too small?)")
+    small = max_normalise(small, small_mask)
+    _logger.debug("prepared %d of %d images, roi %s, pad %s, working size %d", len(indices), len(stack), roi, pad, size)
+    return PreparedImages(small, small_mask, indices, roi, pad, (H, W), full_mask, int(seed), max_images)
+
+
+def _restore(normals: np.ndarray, prepared: PreparedImages) -> tuple[np.ndarray, np.ndarray]:
+    """Working-grid normals [h, h, 3] -> full-frame (normals [H, W, 3] float32, valid [H, W] bool)."""
+    r_s, r_e, c_s, c_e = prepared.roi
+    top, bottom, left, right = prepared.pad
+    if any(prepared.pad):
+        side_h, side_w = r_e - r_s + top + bottom, c_e - c_s + left + right
+        square = uncrop_normals(normals, None, (side_h, side_w))
+        full = np.zeros((*prepared.full_hw, 3), np.float32)
+        full[r_s:r_e, c_s:c_e] = square[top : side_h - bottom, left : side_w - right]
+    else:
+        full = uncrop_normals(normals, prepared.roi, prepared.full_hw)
+    valid = np.any(full != 0, axis=2)
+    if prepared.input_mask is not None:
+        valid &= prepared.input_mask
+        full[~valid] = 0
+    return full, valid
+
+
+# ----------------------------------------------------------------------------------------------- results
+
+
+@dataclass
+class Prediction:
+    """Full-frame result of :meth:`Predictor.predict`.
+
+    normals: [H, W, 3] float32 unit normals (x right, y up, z toward the camera), 0 where ``mask`` is False.
+    mask: [H, W] bool valid pixels (inside the input mask, if any). indices: [K] images used, in stack order.
+    roi: crop (r_s, r_e, c_s, c_e); resolution: working size h; tiles: network runs (m x m in scalable mode,
+    empty tiles skipped); seed: decoder seed; time_s: wall time of the network part.
+    """
+
+    normals: np.ndarray
+    mask: np.ndarray
+    indices: np.ndarray
+    roi: Roi
+    resolution: int
+    tiles: int
+    seed: int
+    time_s: float
+    extras: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------- predictor
+
+
+def _generator(seed: int | torch.Generator | None) -> torch.Generator:
+    if isinstance(seed, torch.Generator):
+        return seed
+    return torch.Generator().manual_seed(int(seed or 0))
+
+
+class Predictor:
+    """GeoUniPS inference on images in memory, like Segment Anything's ``SamPredictor``.
+
+    ``set_images`` prepares a stack (and, when the network runs as one tile, caches the lighting context), then
+    ``predict`` decodes, possibly several times with different seeds; ``predict(images, mask)`` does both.
+    ``predict_torch`` is the tensor core for batch users. The model stays a plain ``nn.Module``; this class owns
+    device, dtype, ``torch.inference_mode`` and every transform.
+
+    Memory knobs: ``pixel_samples`` (decoder chunk, cost grows with its square), ``tile_size`` (polyphase tile of
+    the scalable mode, and the step of the working-resolution rule), ``max_res`` (cap of the working size h).
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+        max_res: int = 512,
+        tile_size: int = 512,
+        scalable: bool = False,
+        pixel_samples: int = 10000,
+        margin: int = 8,
+        rectangular: Rectangular = "auto",
+    ) -> None:
+        if pixel_samples < 1:
+            raise ValueError(f"pixel_samples must be >= 1, got {pixel_samples}")
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        working_size(1, 1, max_res, tile_size)  # validates both
+        self.model = model.to(device=device, dtype=dtype).eval() if (device or dtype) else model.eval()
+        param = next(iter(self.model.parameters()), None)
+        self.device = param.device if param is not None else torch.device(device or "cpu")
+        self.dtype = param.dtype if param is not None else (dtype or torch.float32)
+        self.max_res, self.tile_size, self.scalable = int(max_res), int(tile_size), bool(scalable)
+        self.pixel_samples, self.margin, self.rectangular = int(pixel_samples), int(margin), rectangular
+        self.reset_images()
+
+    # ------------------------------------------------------------------------------------------ state
+    def reset_images(self) -> None:
+        """Forget the images set by :meth:`set_images`."""
+        self.prepared: PreparedImages | None = None
+        self._images: Tensor | None = None
+        self._mask: Tensor | None = None
+        self._context: list[Tensor | None] | None = None
+
+    @property
+    def is_image_set(self) -> bool:
+        return self.prepared is not None
+
+    def _num_tiles_per_side(self, size: int) -> int:
+        return size // self.tile_size if self.scalable and size % self.tile_size == 0 else 1
+
+    def set_images(self, images: np.ndarray | Sequence[np.ndarray], mask: np.ndarray | None = None, *,
+                   max_images: int | None = None, seed: int = 0) -> PreparedImages:
+        """Prepare N images [H, W, 3] (uint8/uint16/float; or [H, W, 4] with alpha) and an optional mask [H, W].
+
+        ``max_images`` picks a seeded subset (see :func:`select_images`); the choice is in ``prepared.indices``.
+        When the network runs as a single tile, the lighting context is computed here once.
+        """
+        self.reset_images()
+        prepared = prepare_images(images, mask, max_images=max_images, seed=seed, margin=self.margin,
+                                  max_res=self.max_res, tile_size=self.tile_size, scalable=self.scalable,
+                                  rectangular=self.rectangular)
+        x = torch.from_numpy(prepared.images).permute(0, 3, 1, 2)[None]  # [1, K, 3, h, h]
+        m = torch.from_numpy(prepared.mask)[None, None]  # [1, 1, h, h]
+        self._images = x.to(self.device, self.dtype)
+        self._mask = m.to(self.device, self.dtype)
+        self.prepared = prepared
+        if self._num_tiles_per_side(prepared.size) == 1:
+            with torch.inference_mode():
+                self._context = [self.model.encode(self._images, self._mask)]
+        return prepared
+
+    # ------------------------------------------------------------------------------------------ inference
+    def predict_torch(self, images: Tensor, mask: Tensor, *, generator: torch.Generator | int | None = 0,
+                      pixel_samples: int | None = None, context: Sequence[Tensor | None] | None = None) -> Tensor:
+        """Normals on the working grid for prepared stacks.
+
+        images [B, K, 3, h, h] max-normalised, mask [B, 1, h, h] -> unit normals [B, 3, h, h] float32 (zero outside
+        the mask). In scalable mode with h = m * tile_size (m > 1) the grid is split into m² polyphase tiles
+        ``x[..., ky::m, kx::m]`` run one by one (empty ones skipped) and merged back. ``context``: cached GLCs,
+        one per tile (None entries are computed). Inputs are moved to the predictor's device and dtype.
+        """
+        if images.ndim != 5 or mask.ndim != 4 or images.shape[-2:] != mask.shape[-2:]:
+            raise ValueError(f"expected images [B, K, 3, h, h] and mask [B, 1, h, h], got {tuple(images.shape)} "
+                             f"and {tuple(mask.shape)}")
+        gen = _generator(generator)
+        samples = int(pixel_samples or self.pixel_samples)
+        images = images.to(self.device, self.dtype)
+        mask = mask.to(self.device, self.dtype)
+        B, _, _, h, w = images.shape
+        m = self._num_tiles_per_side(h) if h == w else 1
+        out = torch.zeros(B, 3, h, w, dtype=torch.float32, device=self.device)
+        self._last_tiles = 0
+        with torch.inference_mode():
+            for t in range(m * m):
+                ky, kx = divmod(t, m)
+                tile_mask = mask[..., ky::m, kx::m]
+                if not bool(tile_mask.any()):
+                    continue
+                tile_images = images[..., ky::m, kx::m]
+                glc = context[t] if context is not None and context[t] is not None else None
+                if glc is None:
+                    glc = self.model.encode(tile_images, tile_mask)
+                normals = self.model.decode(glc, tile_images, tile_mask, decoder_resolution=tile_images.shape[-1],
+                                            pixel_samples=samples, generator=gen)
+                out[..., ky::m, kx::m] = normals.float() * (tile_mask > 0)
+                self._last_tiles += 1
+        return out
+
+    def predict(self, images: np.ndarray | Sequence[np.ndarray] | None = None, mask: np.ndarray | None = None, *,
+                seed: int = 0, max_images: int | None = None, pixel_samples: int | None = None) -> Prediction:
+        """Full-frame normals.
+
+        With ``images`` (N x [H, W, 3]) this first calls :meth:`set_images` (``max_images`` drawn with ``seed``);
+        without, it reuses the images already set. ``seed`` also drives the decoder's pixel split.
+        Returns a :class:`Prediction` (normals [H, W, 3] float32, mask [H, W] bool, indices, roi, ...).
+        """
+        if images is not None:
+            self.set_images(images, mask, max_images=max_images, seed=seed)
+        elif mask is not None or max_images is not None:
+            raise ValueError("mask/max_images need images; pass them together or call set_images()")
+        if self.prepared is None or self._images is None or self._mask is None:
+            raise RuntimeError("no images set: call predictor.set_images(images, mask) first, "
+                               "or pass them to predict(images, mask)")
+        start = time.perf_counter()
+        normals = self.predict_torch(self._images, self._mask, generator=seed, pixel_samples=pixel_samples,
+                                     context=self._context)
+        elapsed = time.perf_counter() - start
+        small = normals[0].permute(1, 2, 0).cpu().numpy()  # [h, h, 3]
+        full, valid = _restore(small, self.prepared)
+        return Prediction(normals=full, mask=valid, indices=self.prepared.indices.copy(), roi=self.prepared.roi,
+                          resolution=self.prepared.size, tiles=self._last_tiles, seed=int(seed), time_s=elapsed)
+
+    __call__ = predict

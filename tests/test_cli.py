@@ -1,0 +1,287 @@
+"""The ``geoprior`` command line and the eval runner, on tiny synthetic objects in tmp_path.
+
+The network runs use the micro preset at a 32 x 32 working size (``--tile-size 32 --max-res 32``) so the whole
+module stays within a few seconds per model run on CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from geoprior.cli import build_parser, default_checkpoint, main
+from geoprior.eval.runner import (
+    evaluate_dataset,
+    find_objects,
+    records_to_json,
+    records_to_table,
+)
+from geoprior.io.images import read_normal_map, write_normal_png
+from geoprior.models import GeoUniPS
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: Small-model flags shared by every network run in these tests.
+FAST = ["--preset", "micro", "--tile-size", "32", "--max-res", "32", "--pixel-samples", "2048", "--device", "cpu"]
+
+LIGHTS = np.array([[0.0, 0.0, 1.0], [0.4, 0.0, 0.92], [-0.4, 0.0, 0.92], [0.0, 0.4, 0.92], [0.0, -0.4, 0.92],
+                   [0.3, 0.3, 0.9]])
+
+
+def sphere_normals(height: int = 48, width: int = 56, radius: float = 14.0) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals [H, W, 3] of a centred sphere (x right, y up, z toward the camera) and its mask [H, W]."""
+    rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
+    x = (cols - (width - 1) / 2) / radius
+    y = -(rows - (height - 1) / 2) / radius
+    r2 = x**2 + y**2
+    mask = r2 < 1.0
+    normals = np.zeros((height, width, 3))
+    normals[mask] = np.stack([x[mask], y[mask], np.sqrt(1 - r2[mask])], axis=1)
+    return normals.astype(np.float32), mask
+
+
+def write_sphere_object(folder: Path, *, bits: int = 8, num_images: int = 6, size: tuple[int, int] = (48, 56),
+                        gt: bool = True, lights: bool = True, mask: bool = True) -> Path:
+    """A Lambertian sphere in the official layout: L01.png ..., mask.png, gt_normal.png, light_directions.txt."""
+    folder.mkdir(parents=True, exist_ok=True)
+    normals, object_mask = sphere_normals(*size)
+    dirs = LIGHTS[:num_images] / np.linalg.norm(LIGHTS[:num_images], axis=1, keepdims=True)
+    top = 2**bits - 1
+    for k, light in enumerate(dirs):
+        shading = np.clip(normals @ light, 0, 1) * 0.8 * object_mask
+        colour = np.stack([shading, 0.9 * shading, 0.8 * shading], axis=2)
+        pixels = np.rint(top * colour).astype(np.uint8 if bits == 8 else np.uint16)
+        cv2.imwrite(str(folder / f"L{k + 1:02d}.png"), pixels[:, :, ::-1])
+    if mask:
+        cv2.imwrite(str(folder / "mask.png"), np.where(object_mask, 255, 0).astype(np.uint8))
+    if gt:
+        write_normal_png(folder / "gt_normal.png", normals, 16, mask=object_mask)
+    if lights:
+        np.savetxt(folder / "light_directions.txt", dirs)
+    return folder
+
+
+def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    """(exit status, stdout, stderr) of ``geoprior argv...`` run in-process; argparse exits become statuses."""
+    try:
+        status = main([str(a) for a in argv])
+    except SystemExit as exit_:
+        status = int(exit_.code or 0)
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err
+
+
+def save_micro_checkpoint(path: Path, *, prefix: str = "module.") -> Path:
+    """A micro-preset model saved like the official ``ckpt.pytmodel`` (DataParallel ``module.`` keys)."""
+    with torch.random.fork_rng(devices=[]):  # seeded weights without touching the global RNG
+        torch.manual_seed(0)
+        model = GeoUniPS.from_preset("micro")
+    torch.save({prefix + k: v for k, v in model.state_dict().items()}, path)
+    return path
+
+
+# --------------------------------------------------------------------------------------------- parser
+
+
+def test_parser_has_the_commands_and_default_checkpoint_is_none() -> None:
+    parser = build_parser()
+    commands = next(a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert {"predict", "eval", "convert", "info"} <= set(commands)
+    assert default_checkpoint() is None
+
+
+def test_plugin_subcommand_is_registered(monkeypatch: pytest.MonkeyPatch) -> None:
+    plugin = types.ModuleType("geoprior.train.cli")
+
+    def register(subparsers) -> None:
+        p = subparsers.add_parser("train", help="plugin")
+        p.add_argument("--steps", type=int, default=1)
+        p.set_defaults(func=lambda args: 0 if args.steps == 3 else 5)
+
+    plugin.register = register
+    monkeypatch.setitem(sys.modules, "geoprior.train.cli", plugin)
+    assert main(["train", "--steps", "3"]) == 0
+    assert main(["train"]) == 5
+
+
+def test_python_dash_m_runs(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    done = subprocess.run([sys.executable, "-m", "geoprior", "--help"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert "predict" in done.stdout and "convert" in done.stdout
+
+
+# --------------------------------------------------------------------------------------------- predict
+
+
+def test_predict_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("OpenEXR")
+    obj = write_sphere_object(tmp_path / "in" / "sphere.data")
+    out = tmp_path / "out"
+    status, stdout, stderr = run_cli(capsys, "predict", obj, "-o", out, "--random-weights", *FAST,
+                                     "--seed", "3", "--max-images", "4", "--format", "png16,exr,npy")
+    assert status == 0, stderr
+    assert "RANDOM weights" in stderr  # the loud warning
+    folder = out / "sphere"
+    expected = {"normal.png", "normal16.png", "normal.exr", "normal.npy", "mask.png", "error.png", "error30.png",
+                "inputs.png", "result.json"}
+    assert {p.name for p in folder.iterdir()} == expected
+    assert [p.name for p in out.iterdir()] == ["sphere"]  # no temporary leftovers
+    result = json.loads((folder / "result.json").read_text())
+    assert result["seed"] == 3 and result["num_images"] == 4 and result["random_weights"] is True
+    assert len(result["images"]) == 4 and all(name.startswith("L") for name in result["images"])
+    assert 0 <= result["mae_deg"] <= 180 and result["preset"] == "micro"
+    normals = np.load(folder / "normal.npy")
+    assert normals.shape == (48, 56, 3) and normals.dtype == np.float32
+    mask = cv2.imread(str(folder / "mask.png"), cv2.IMREAD_UNCHANGED) > 0
+    np.testing.assert_allclose(np.linalg.norm(normals[mask], axis=1), 1, atol=1e-5)
+    assert not normals[~mask].any()
+    png16 = read_normal_map(folder / "normal16.png")
+    np.testing.assert_allclose(png16[mask], normals[mask], atol=1e-3)
+    assert "sphere: MAE" in stdout
+
+    # Same output again: refused without --overwrite (nothing touched), replaced with it.
+    before = (folder / "normal.png").read_bytes()
+    status, _, stderr = run_cli(capsys, "predict", obj, "-o", out, "--random-weights", *FAST, "--seed", "3",
+                                "--max-images", "4")
+    assert status == 1 and "--overwrite" in stderr
+    assert (folder / "normal.png").read_bytes() == before and (folder / "normal.exr").exists()
+    status, _, stderr = run_cli(capsys, "predict", obj, "-o", out, "--random-weights", *FAST, "--seed", "3",
+                                "--max-images", "4", "--overwrite")
+    assert status == 0, stderr
+    assert (folder / "normal.png").read_bytes() == before  # same seed, same result
+    assert not (folder / "normal.exr").exists()  # the folder was replaced as a whole
+    assert [p.name for p in out.iterdir()] == ["sphere"]
+
+
+def test_predict_folder_of_objects_continues_after_a_failure(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    root = tmp_path / "dataset"
+    write_sphere_object(root / "a_good.data", gt=False, num_images=3)
+    bad = write_sphere_object(root / "b_bad.data", num_images=3)
+    (bad / "L02.png").write_bytes(b"\x89PNG not really")
+    out = tmp_path / "out"
+    status, _, stderr = run_cli(capsys, "predict", root, "-o", out, "--random-weights", *FAST)
+    assert status == 1
+    assert "L02.png" in stderr and "corrupt" in stderr and "1 of 2" in stderr
+    assert [p.name for p in out.iterdir()] == ["a_good"]
+    names = {p.name for p in (out / "a_good").iterdir()}
+    assert "error.png" not in names and {"normal.png", "mask.png", "result.json"} <= names  # no GT: no error map
+    assert json.loads((out / "a_good" / "result.json").read_text())["mae_deg"] is None
+
+
+def test_predict_requires_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    obj = write_sphere_object(tmp_path / "sphere.data", num_images=3)
+    status, _, stderr = run_cli(capsys, "predict", obj, "-o", tmp_path / "out", "--preset", "micro")
+    assert status == 1 and "no checkpoint" in stderr and "--random-weights" in stderr
+    assert not any((tmp_path / "out").iterdir())
+
+
+# --------------------------------------------------------------------------------------------- checkpoints
+
+
+def test_info_convert_and_predict_from_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ckpt = save_micro_checkpoint(tmp_path / "ckpt.pytmodel")
+    status, stdout, stderr = run_cli(capsys, "info", ckpt)
+    assert status == 0, stderr
+    assert "matches preset(s): micro" in stdout and "module." in stdout
+    n_params = sum(p.numel() for p in GeoUniPS.from_preset("micro", device="meta").state_dict().values())
+    assert f"{n_params:,}" in stdout
+
+    converted = tmp_path / "micro.safetensors"
+    status, stdout, stderr = run_cli(capsys, "convert", ckpt, converted)
+    assert status == 0, stderr
+    assert converted.is_file()
+    status, _, stderr = run_cli(capsys, "convert", ckpt, converted)
+    assert status == 1 and "--overwrite" in stderr
+    status, stdout, _ = run_cli(capsys, "info", converted)
+    assert status == 0 and "micro" in stdout
+    loaded = GeoUniPS.from_pretrained(converted, config="micro")
+    reference = torch.load(ckpt, weights_only=True)
+    for key, value in loaded.state_dict().items():
+        torch.testing.assert_close(value, reference["module." + key], rtol=0, atol=0)
+
+    obj = write_sphere_object(tmp_path / "sphere.data", num_images=3)
+    status, _, stderr = run_cli(capsys, "predict", obj, "-o", tmp_path / "out", "--checkpoint", converted,
+                                *FAST[2:])  # no --preset: inferred from the keys
+    assert status == 0, stderr
+    result = json.loads((tmp_path / "out" / "sphere" / "result.json").read_text())
+    assert result["preset"] == "micro" and result["checkpoint"] == str(converted) and not result["random_weights"]
+
+
+def test_info_reports_key_problems(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    sd = {k: v for k, v in torch.load(save_micro_checkpoint(tmp_path / "c.pt", prefix=""), weights_only=True).items()}
+    sd.pop(next(iter(sd)))
+    sd["regressor.extra.weight"] = torch.zeros(1)
+    torch.save(sd, tmp_path / "broken.pt")
+    status, stdout, _ = run_cli(capsys, "info", tmp_path / "broken.pt")
+    assert status == 1
+    assert "closest is micro" in stdout and "1 missing, 1 unexpected" in stdout and "regressor.extra.weight" in stdout
+
+
+# --------------------------------------------------------------------------------------------- eval
+
+
+def test_find_objects(tmp_path: Path) -> None:
+    a = write_sphere_object(tmp_path / "ds" / "a.data", num_images=3)
+    b = write_sphere_object(tmp_path / "ds" / "b.data", num_images=3)
+    (tmp_path / "ds" / "notes").mkdir()
+    assert find_objects(tmp_path / "ds") == [a, b]
+    assert find_objects(a) == [a]
+
+
+def test_eval_woodham_k_subsets_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = tmp_path / "ds"
+    write_sphere_object(root / "s8.data")
+    write_sphere_object(root / "s16.data", bits=16)
+    report = tmp_path / "report.json"
+    table_csv = tmp_path / "table.csv"
+    status, stdout, stderr = run_cli(capsys, "eval", root, "--method", "woodham", "--k", "1,4,all",
+                                     "--seed", "0,1", "--json", report, "--csv", table_csv)
+    assert status == 1  # K=1 cannot work for Woodham: reported per run, the rest still runs
+    assert "needs at least 3 images" in stderr and "K=1" in stderr
+    assert "| object | K=4 | K=all |" in stdout and "| mean |" in stdout
+    summary = json.loads(report.read_text())
+    assert summary["method"] == "woodham" and set(summary["objects"]) == {"s8", "s16"}
+    for name, entry in summary["objects"].items():
+        assert entry["mae"] == entry["mae_by_k"]["K=all"] < 3.0, name  # Lambertian sphere: near-exact
+        assert len(entry["runs"]) == 6 and {r["seed"] for r in entry["runs"]} == {0, 1}
+        four = [r for r in entry["runs"] if r["k"] == 4]
+        assert all(r["num_images"] == 4 for r in four) and four[0]["images"] != four[1]["images"]
+    assert summary["mean_mae"] == pytest.approx(np.mean([o["mae"] for o in summary["objects"].values()]))
+    assert table_csv.read_text().splitlines()[0] == "object,K=4,K=all"
+
+
+def test_eval_geounips_runner_records(tmp_path: Path) -> None:
+    from geoprior.predict import Predictor
+
+    write_sphere_object(tmp_path / "ds" / "s.data", num_images=4)
+    predictor = Predictor(GeoUniPS.from_preset("micro"), max_res=32, tile_size=32, pixel_samples=2048)
+    records = evaluate_dataset(tmp_path / "ds", "geounips", predictor=predictor, ks=(2, None), seeds=(5,))
+    assert [(r.k, r.num_images, r.ok) for r in records] == [(2, 2, True), (None, 4, True)]
+    assert records[1].images == ["L01.png", "L02.png", "L03.png", "L04.png"]
+    assert set(records_to_table(records)["s"]) == {"K=2", "K=all"}
+    summary = records_to_json(records, "geounips")
+    assert summary["objects"]["s"]["mae"] == records[1].mae and summary["mean_mae"] == records[1].mae
+
+
+def test_eval_geounips_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    write_sphere_object(tmp_path / "ds" / "s.data", num_images=3)
+    report = tmp_path / "r.json"
+    status, stdout, stderr = run_cli(capsys, "eval", tmp_path / "ds", "--method", "geounips", "--random-weights",
+                                     *FAST, "--k", "all", "--json", report, "--table", "csv")
+    assert status == 0, stderr
+    assert stdout.splitlines()[1] == "object,K=all"
+    summary = json.loads(report.read_text())
+    assert set(summary) >= {"method", "objects", "mean_mae"} and 0 < summary["objects"]["s"]["mae"] <= 180

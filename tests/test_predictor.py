@@ -1,0 +1,266 @@
+"""Predictor: official preprocessing, subset selection, padding of rectangles, scalable tiles, uncrop.
+
+Most checks use a per-pixel stand-in network (exact and instant); a few run the micro preset at 32 x 32.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from test_cli import sphere_normals, write_sphere_object
+from torch import Tensor, nn
+
+from geoprior.io.images import read_image_native, read_mask
+from geoprior.models import GeoUniPS
+from geoprior.predict import Predictor, prepare_images, select_images, working_size
+from geoprior.transforms import list_official_images, load_official, working_resolution
+
+
+class PixelNet(nn.Module):
+    """Stand-in with the GeoUniPS encode/decode interface: the normal of a pixel is its normalised mean
+    observation (a per-pixel function, so tiling must not change it). Records the decoder grid sizes."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale = nn.Parameter(torch.ones(()))
+        self.calls: list[tuple[int, int]] = []
+
+    def encode(self, images: Tensor, mask: Tensor) -> Tensor:
+        return images.mean(dim=(-2, -1), keepdim=True)[:, :, :, :1]  # [B, K, 3, 1, 1]
+
+    def decode(self, glc: Tensor, images: Tensor, mask: Tensor, *, decoder_resolution: int, pixel_samples: int,
+               generator: torch.Generator) -> Tensor:
+        self.calls.append((images.shape[-2], images.shape[-1]))
+        v = images.mean(dim=1) * self.scale + torch.tensor([0.0, 0.0, 0.5], dtype=images.dtype)[:, None, None]
+        return v / v.norm(dim=1, keepdim=True) * (mask > 0)
+
+
+def random_stack(rng: np.random.Generator, num: int, height: int, width: int, dtype=np.uint8) -> np.ndarray:
+    if dtype == np.float32:
+        return rng.random((num, height, width, 3), dtype=np.float32) + 0.05
+    top = np.iinfo(dtype).max
+    return rng.integers(1, top, size=(num, height, width, 3)).astype(dtype)
+
+
+@pytest.fixture(scope="module")
+def micro() -> GeoUniPS:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        return GeoUniPS.from_preset("micro")
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
+def test_select_images_is_the_official_seeded_draw() -> None:
+    np.testing.assert_array_equal(select_images(5, None, seed=9), np.arange(5))
+    np.testing.assert_array_equal(select_images(7, 3, seed=11), np.random.RandomState(11).permutation(7)[:3])
+    np.testing.assert_array_equal(select_images(7, 3, seed=11), select_images(7, 3, seed=11))
+    assert len(select_images(3, 10, seed=0)) == 3  # more than there are: all, in a random order
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="max_images"):
+            select_images(4, bad)
+
+
+@pytest.mark.parametrize("crop", [(100, 80), (513, 200), (1100, 1030), (2100, 900), (4000, 6000)])
+def test_working_size_matches_the_official_rule(crop: tuple[int, int]) -> None:
+    for max_res in (512, 1024, 768, 4096):
+        assert working_size(*crop, max_res) == working_resolution(*crop, max_res)
+    assert working_size(*crop, 768, scalable=True) % 512 == 0
+    assert working_size(*crop, 64, tile_size=32) in (32, 64)
+
+
+# --------------------------------------------------------------------------------------------- preprocessing
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_prepare_images_equals_the_official_loader(tmp_path: Path, bits: int) -> None:
+    folder = write_sphere_object(tmp_path / "obj.data", bits=bits, size=(60, 70))
+    files = list_official_images(folder)
+    natives = [read_image_native(f).pixels for f in files]
+    official = load_official(folder, max_images=4, seed=21)
+    prepared = prepare_images(natives, read_mask(folder / "mask.png"), max_images=4, seed=21)
+    np.testing.assert_array_equal(prepared.indices, official.order)
+    assert prepared.roi == official.roi and prepared.pad == (0, 0, 0, 0) and prepared.size == 512
+    np.testing.assert_array_equal(prepared.mask, official.mask)
+    np.testing.assert_allclose(prepared.images, official.images, rtol=0, atol=1e-6)
+
+
+def test_fixture_realdata_loader_through_the_predictor_preprocessing() -> None:
+    from fixtures_util import require_fixture
+
+    root = require_fixture("realdata_loader/expected.json", "realdata_loader/expected.safetensors") / "realdata_loader"
+    safetensors_numpy = pytest.importorskip("safetensors.numpy")
+    expected = json.loads((root / "expected.json").read_text())
+    reference = safetensors_numpy.load_file(str(root / "expected.safetensors"))
+    for run, cfg in sorted(expected["runs"].items()):
+        folder = root / cfg["object"]
+        natives = [read_image_native(f).pixels for f in list_official_images(folder)]
+        prepared = prepare_images(natives, read_mask(folder / "mask.png"), max_images=cfg["max_image_num"],
+                                  seed=cfg["np_seed"], margin=expected["loader_args"]["mask_margin"])
+        assert prepared.indices.tolist() == cfg["order"], run
+        assert [*prepared.full_hw, *prepared.roi] == cfg["roi"], run  # objB: a squashed 194 x 167 border crop
+        image = prepared.images.transpose(3, 1, 2, 0)[None]  # official [1, 3, h, h, K]
+        rows = reference[f"{run}/I_grid_rows"]
+        # Tolerance from the fixture README: parity within 1e-6 on every loaded value.
+        np.testing.assert_allclose(image[:, :, rows][:, :, :, rows], reference[f"{run}/I_grid"], rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(np.packbits(prepared.mask.ravel()), reference[f"{run}/mask_packbits"])
+
+
+def test_rectangle_without_mask_is_padded_not_squashed() -> None:
+    rng = np.random.default_rng(0)
+    images = random_stack(rng, 2, 40, 64, np.uint16)
+    padded = prepare_images(images, tile_size=32, max_res=64)
+    assert padded.roi == (0, 40, 0, 64) and padded.pad == (12, 12, 0, 0) and padded.size == 64
+    # The padded band (12/64 of the height at each side) is outside the working mask.
+    assert not padded.mask[:10].any() and not padded.mask[-10:].any() and padded.mask[14:50].all()
+    squashed = prepare_images(images, tile_size=32, max_res=64, rectangular="squash")
+    assert squashed.pad == (0, 0, 0, 0) and squashed.mask.all()
+    # With a mask the official crop is kept (here a full-frame squash because the object touches the border).
+    mask = np.ones((40, 64), bool)
+    assert prepare_images(images, mask, tile_size=32, max_res=64).pad == (0, 0, 0, 0)
+    assert prepare_images(images, mask, tile_size=32, max_res=64, rectangular="pad").pad == (12, 12, 0, 0)
+
+
+def test_padded_prediction_keeps_the_geometry() -> None:
+    """A per-pixel net on a padded rectangle: the full-frame result is the per-pixel answer (up to resampling);
+    a squash would stretch the 40 x 72 field into a square first."""
+    height, width = 40, 72
+    cols = np.linspace(-0.9, 0.9, width, dtype=np.float32)
+    field = np.zeros((height, width, 3), np.float32)
+    field[..., 0], field[..., 2] = cols, 1.0
+    images = np.stack([field + 0.01, field + 0.02])
+    result = Predictor(PixelNet(), tile_size=32, max_res=64).predict(images)
+    assert result.normals.shape == (height, width, 3) and result.normals.dtype == np.float32
+    assert result.resolution == 64 and result.mask[2:-2].all()
+    scaled = images / (images.mean(axis=3).max(axis=(1, 2))[:, None, None, None] + 1e-6)  # max normalisation
+    v = scaled.mean(axis=0) + np.array([0, 0, 0.5], np.float32)
+    truth = v / np.linalg.norm(v, axis=2, keepdims=True)
+    np.testing.assert_allclose(result.normals[result.mask], truth[result.mask], atol=2e-2)
+
+
+# --------------------------------------------------------------------------------------------- predictor
+
+
+def test_predict_outputs_and_caching(micro: GeoUniPS) -> None:
+    _, mask = sphere_normals(48, 56)
+    rng = np.random.default_rng(1)
+    images = (random_stack(rng, 5, 48, 56) * mask[None, :, :, None]).astype(np.uint8)
+    predictor = Predictor(micro, max_res=32, tile_size=32, pixel_samples=2048)
+    with pytest.raises(RuntimeError, match="set_images"):
+        predictor.predict()
+    result = predictor.predict(images, mask, seed=4, max_images=3)
+    assert result.normals.shape == (48, 56, 3) and result.normals.dtype == np.float32
+    assert result.mask.dtype == bool and not (result.mask & ~mask).any() and result.mask.sum() > 0.8 * mask.sum()
+    np.testing.assert_allclose(np.linalg.norm(result.normals[result.mask], axis=1), 1, atol=1e-5)
+    assert not result.normals[~result.mask].any()
+    np.testing.assert_array_equal(result.indices, select_images(5, 3, seed=4))
+    assert result.resolution == 32 and result.tiles == 1 and result.seed == 4
+
+    # The context is cached by set_images: predicting again with the same seed gives the same map.
+    again = predictor.predict(seed=4)
+    np.testing.assert_array_equal(again.normals, result.normals)
+    other = predictor.predict(seed=5)
+    np.testing.assert_allclose(np.linalg.norm(other.normals[other.mask], axis=1), 1, atol=1e-5)
+
+
+def test_predict_torch_matches_the_model(micro: GeoUniPS) -> None:
+    gen = torch.Generator().manual_seed(0)
+    images = torch.rand(1, 3, 3, 32, 32, generator=gen)
+    mask = torch.zeros(1, 1, 32, 32)
+    mask[..., 4:28, 6:26] = 1
+    predictor = Predictor(micro, pixel_samples=2048)
+    out = predictor.predict_torch(images, mask, generator=7)
+    with torch.inference_mode():
+        ref = micro(images, mask, decoder_resolution=32, pixel_samples=2048, generator=7)
+    torch.testing.assert_close(out, ref)
+
+
+def test_scalable_tiles_are_polyphase_and_exact() -> None:
+    rng = np.random.default_rng(2)
+    images = random_stack(rng, 3, 140, 150, np.float32)
+    mask = np.zeros((140, 150), bool)
+    mask[20:120, 30:125] = True
+    whole = Predictor(PixelNet(), tile_size=32, max_res=96)
+    tiled_net = PixelNet()
+    tiled = Predictor(tiled_net, tile_size=32, max_res=96, scalable=True)
+    a = whole.predict(images, mask)
+    b = tiled.predict(images, mask)
+    assert a.resolution == b.resolution == 96 and a.tiles == 1 and b.tiles == 9
+    assert set(tiled_net.calls) == {(32, 32)}  # the network never sees more than one tile
+    np.testing.assert_allclose(b.normals, a.normals, atol=1e-6)
+    np.testing.assert_array_equal(b.mask, a.mask)
+
+
+def test_alpha_channel_is_the_mask_and_dtypes() -> None:
+    rng = np.random.default_rng(3)
+    rgb = random_stack(rng, 2, 50, 50)
+    alpha = np.zeros((2, 50, 50, 1), np.uint8)
+    alpha[:, 12:38, 10:40] = 255
+    predictor = Predictor(PixelNet(), tile_size=32, max_res=32, dtype=torch.float64)
+    result = predictor.predict(np.concatenate([rgb, alpha], axis=3))
+    assert result.mask.any() and not result.mask[:12].any() and not result.mask[:, :10].any()
+    assert predictor.prepared is not None and predictor.prepared.input_mask.sum() == 26 * 30
+    as_float = Predictor(PixelNet(), tile_size=32, max_res=32).predict(list(rgb.astype(np.float32) / 255))
+    assert as_float.normals.shape == (50, 50, 3)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda r: [], "no images"),
+        (lambda r: [r[0], r[1][:30]], "different sizes"),
+        (lambda r: [r[0], r[1].astype(np.uint16)], "mixed bit depths"),
+        (lambda r: [r[0], np.zeros_like(r[1])], "all-black"),
+        (lambda r: [r[0].astype(np.float32), np.full(r[1].shape, np.nan, np.float32)], "NaN/Inf"),
+        (lambda r: [r[0][..., :2]], r"\[H, W, 3\]"),
+        (lambda r: r[0], "N x H x W x 3"),
+    ],
+)
+def test_bad_stacks_raise(make, message: str) -> None:
+    stack = random_stack(np.random.default_rng(4), 2, 40, 40)
+    with pytest.raises((ValueError, TypeError), match=message):
+        Predictor(PixelNet(), tile_size=32).set_images(make(stack))
+
+
+@pytest.mark.parametrize(
+    ("mask", "kwargs", "message"),
+    [
+        (np.ones((30, 40), bool), {}, r"mask is \(30, 40\)"),
+        (np.zeros((40, 40), bool), {}, "all zero"),
+        (None, {"max_images": 0}, "max_images"),
+        (None, {"max_images": -3}, "max_images"),
+    ],
+)
+def test_bad_masks_and_counts_raise(mask, kwargs, message: str) -> None:
+    stack = random_stack(np.random.default_rng(5), 2, 40, 40)
+    with pytest.raises(ValueError, match=message):
+        Predictor(PixelNet(), tile_size=32).set_images(stack, mask, **kwargs)
+
+
+def test_constructor_checks() -> None:
+    with pytest.raises(ValueError, match="pixel_samples"):
+        Predictor(PixelNet(), pixel_samples=0)
+    with pytest.raises(ValueError, match="tile_size"):
+        Predictor(PixelNet(), tile_size=0)
+    with pytest.raises(ValueError, match="rectangular"):
+        prepare_images(random_stack(np.random.default_rng(6), 1, 8, 8), rectangular="stretch")
+
+
+def test_uncrop_restores_the_roi(tmp_path: Path) -> None:
+    """With a mask the normals come back in the original frame, aligned with the object."""
+    normals_gt, mask = sphere_normals(90, 110, radius=30)
+    images = np.stack([np.clip(normals_gt @ np.array([0.1 * k, 0.2, 0.95]), 0.02, 1) for k in range(3)])
+    images = np.repeat(images[..., None], 3, axis=3).astype(np.float32) * mask[None, :, :, None]
+    result = Predictor(PixelNet(), tile_size=32, max_res=64).predict(images, mask)
+    prepared = prepare_images(images, mask, tile_size=32, max_res=64)
+    r_s, r_e, c_s, c_e = result.roi
+    assert result.roi == prepared.roi and 0 < r_s and r_e < 90 and 0 < c_s and c_e < 110
+    assert not result.mask[:r_s].any() and not result.mask[:, c_e:].any()
+    eroded = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert result.mask[eroded].all()
