@@ -113,9 +113,13 @@ def _format_list(text: str) -> list[str]:
 # ----------------------------------------------------------------------------------------------- model loading
 
 
+DEMO_WEIGHTS = Path(__file__).resolve().parent / "weights" / "demo.safetensors"
+
+
 def default_checkpoint() -> Path | None:
-    """The checkpoint used when ``--checkpoint`` is not given. None: no weights ship with the package yet."""
-    return None
+    """The checkpoint used when ``--checkpoint`` is not given: the small demo model shipped in the package
+    (``geoprior/weights/demo.safetensors``; trained on our synthetic scenes, see docs/demo_model.md), if present."""
+    return DEMO_WEIGHTS if DEMO_WEIGHTS.is_file() else None
 
 
 @cache

@@ -1,0 +1,34 @@
+"""The README's main job (``geoprior demo``) end to end on the embedded scene."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from geoprior.cli import main
+from geoprior.synthetic import render_blob
+
+
+def test_blob_scene_is_deterministic_and_consistent():
+    a, b = render_blob(48, 6, seed=3), render_blob(48, 6, seed=3)
+    assert np.array_equal(a.images, b.images) and not np.array_equal(a.images, render_blob(48, 6, seed=4).images)
+    n = a.normals[a.mask]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1, atol=1e-5)
+    assert (n[:, 2] > 0).all()
+
+
+def test_demo_writes_pictures_and_results(tmp_path):
+    from geoprior import GeoUniPS
+    from geoprior.checkpoint import save_safetensors
+
+    ckpt = save_safetensors(GeoUniPS.from_preset("micro"), tmp_path / "micro.safetensors")
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), "--size", "48", "--checkpoint", str(ckpt)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["methods"]) == {"woodham", "geounips"}
+    assert results["methods"]["woodham"]["mae_deg"] < 10  # calibrated least squares on a glossy blob
+    summary = cv2.imread(str(out / "summary.png"))
+    assert summary is not None and summary.shape[1] == 6 * 192
+    for name in ("inputs.png", "normal_gt.png", "woodham_normal.png", "woodham_error30.png", "geounips_normal.png"):
+        assert cv2.imread(str(out / name)) is not None, name
+    assert main(["demo", "-o", str(out), "--size", "48"]) == 1  # refuses to overwrite without --overwrite
