@@ -1,0 +1,115 @@
+"""SDM-UniPS: our state-dict-compatible network and the geometry graft on it."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from adapters_util import check_training_step, frozen_copy, read_key_listing
+from geoprior.branches import GeometryBranch
+from geoprior.checkpoint import CheckpointError
+from geoprior_adapters import load_grafted, save_grafted
+from geoprior_adapters.sdm_unips import GraftedSDMUniPS, SDMUniPSNet, filter_sdm_unips, graft, load_sdm_unips
+
+RES, CANON, GEO_RES = 64, 32, 56  # 2x2 polyphase sub-images; geometry at 56 = 4 x 14 patches
+
+
+@pytest.mark.parametrize("output, section", [("normal", 0), ("brdf", 1)])
+def test_state_dict_matches_official_listing(output, section):
+    spec = read_key_listing("sdm_unips_state_dict_keys.txt", section)
+    with torch.device("meta"):
+        net = SDMUniPSNet(output=output)
+    ours = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    assert list(ours) == list(spec)
+    assert ours == spec
+    assert sum(p.numel() for p in net.parameters()) == {"normal": 62_753_711, "brdf": 62_976_436}[output]
+
+
+def test_filter_strips_data_parallel_prefix():
+    sd = {"module.image_encoder.backbone.backbone.0.downsample_layers.0.0.weight": torch.zeros(1),
+          "module.glc_upsample.comm.enc.0.mab.fc_q.weight": torch.zeros(1)}
+    assert set(filter_sdm_unips({"state_dict": sd})) == {k[len("module."):] for k in sd}
+    with pytest.raises(CheckpointError, match="not an SDM-UniPS checkpoint"):
+        filter_sdm_unips({"aggregator.camera_token": torch.zeros(1)})
+
+
+@pytest.fixture(scope="module")
+def net() -> SDMUniPSNet:
+    torch.manual_seed(0)
+    return SDMUniPSNet(pixel_samples=48).eval()
+
+
+@pytest.fixture(scope="module")
+def branch() -> GeometryBranch:
+    torch.manual_seed(1)
+    return GeometryBranch.from_preset("micro")
+
+
+@pytest.fixture(scope="module")
+def inputs() -> tuple:
+    g = torch.Generator().manual_seed(2)
+    I = torch.rand(1, 3, RES, RES, 3, generator=g) + 0.1
+    M = torch.zeros(1, 1, RES, RES)
+    M[..., 24:34, 26:36] = 1
+    return I, M, torch.tensor([[3]]), torch.tensor([[RES]]), torch.tensor([[CANON]])
+
+
+def _normals(model, inputs) -> torch.Tensor:
+    return model(*inputs, generator=torch.Generator().manual_seed(3))[0]
+
+
+@pytest.mark.parametrize("widen_aggregation", [False, True])
+def test_graft_is_bit_exact_at_init(net, branch, inputs, widen_aggregation):
+    grafted = graft(net, branch, geometry_resolution=GEO_RES, widen_aggregation=widen_aggregation).eval()
+    assert isinstance(grafted, GraftedSDMUniPS)
+    assert grafted.host.glc_upsample.comm.enc[0].mab.fc_q.in_features == 259 + branch.out_channels
+    with torch.no_grad():
+        ref, out = frozen_copy(net)(*inputs, generator=torch.Generator().manual_seed(3)), grafted(
+            *inputs, generator=torch.Generator().manual_seed(3))
+    assert len(out) == len(ref) == 4
+    for a, b in zip(ref, out):
+        assert torch.equal(a, b)  # split LayerNorm + split-sum projections: bit-exact
+    assert net.glc_upsample.comm.enc[0].mab.fc_q.in_features == 259  # the original is untouched
+
+
+def test_training_step_and_frozen_geometry(net, branch, inputs):
+    grafted = graft(net, branch, geometry_resolution=GEO_RES, widen_aggregation=True)
+    assert all(not p.requires_grad for n, p in grafted.host.named_parameters() if not n.endswith("_extra"))
+    check_training_step(grafted, lambda m: _normals(m, inputs))
+
+
+def test_trainable_baseline_policy(net, branch):
+    grafted = graft(net, branch, geometry_resolution=GEO_RES, train_baseline=True)
+    assert all(p.requires_grad for p in grafted.host.parameters())
+    assert not any(p.requires_grad for p in grafted.geometry.parameters())
+    grafted.set_trainable(baseline=False)
+    assert {n for n, p in grafted.named_parameters() if p.requires_grad} == set(grafted.new_parameter_names())
+
+
+SMALL = dict(depths=(1, 1, 1, 1), dims=(16, 32, 64, 128))  # a reduced encoder keeps the file small
+
+
+def test_save_reload_and_baseline_checkpoint(branch, inputs, tmp_path):
+    torch.manual_seed(4)
+    net = SDMUniPSNet(pixel_samples=48, **SMALL).eval()
+    grafted = graft(net, branch, geometry_resolution=GEO_RES, widen_aggregation=True)
+    with torch.no_grad():
+        for p in grafted.new_parameters():
+            p.normal_(std=0.05)  # as if trained
+        expected = _normals(grafted.eval(), inputs)
+    path = save_grafted(grafted, tmp_path / "grafted.safetensors")
+    torch.manual_seed(10)
+    other = graft(SDMUniPSNet(pixel_samples=48, **SMALL), GeometryBranch.from_preset("micro"), geometry_resolution=GEO_RES,
+                  widen_aggregation=True, inplace=True)
+    load_grafted(other, path)
+    with torch.no_grad():
+        assert torch.equal(_normals(other.eval(), inputs), expected)
+
+    # the baseline's own checkpoint (DataParallel keys) loads into a fresh graft; the new tensors stay zero
+    fresh = graft(SDMUniPSNet(pixel_samples=48, **SMALL), branch, geometry_resolution=GEO_RES, inplace=True).eval()
+    load_sdm_unips(fresh, {f"module.{k}": v for k, v in net.state_dict().items()})
+    with torch.no_grad():
+        assert torch.equal(_normals(fresh, inputs), frozen_copy(net)(*inputs, generator=torch.Generator().manual_seed(3))[0])
+    with pytest.raises(CheckpointError, match="mis-shaped"):
+        bad = dict(net.state_dict())
+        bad["regressor.prediction_normal.regression.2.bias"] = torch.zeros(4)
+        load_sdm_unips(fresh, bad)
