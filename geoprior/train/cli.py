@@ -1,0 +1,130 @@
+"""``geoprior train``: argparse front end of :func:`geoprior.train.train` (registered by ``geoprior/cli.py``).
+
+Several processes: ``torchrun --nproc_per_node N -m geoprior train --data DIR --preset NAME --out RUN_DIR``.
+This module also runs on its own: ``python -m geoprior.train.cli train ...``.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from typing import Any
+
+__all__ = ["config_from_args", "register", "run"]
+
+
+def _num_images(text: str) -> tuple[int, int]:
+    """"3-6" or "4" -> (min, max)."""
+    try:
+        lo, _, hi = text.partition("-")
+        rng = (int(lo), int(hi or lo))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN-MAX or K (e.g. 3-6), got {text!r}") from None
+    if not 1 <= rng[0] <= rng[1]:
+        raise argparse.ArgumentTypeError(f"need 1 <= MIN <= MAX, got {text!r}")
+    return rng
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``train`` sub-command (``set_defaults(func=run)``) to an ``add_subparsers()`` object."""
+    p = subparsers.add_parser("train", help="train GeoUniPS on synthetic scene folders (PS-Wild, PS-Mix, PS-Perp)",
+                              description="Train GeoUniPS (paper recipe by default). Multi-GPU/CPU: "
+                                          "torchrun --nproc_per_node N -m geoprior train ...")
+    d = p.add_argument_group("data")
+    d.add_argument("--data", action="append", required=True, metavar="DIR",
+                   help="dataset root (a scene folder or a folder of scenes); repeat for several")
+    d.add_argument("--val-data", action="append", default=[], metavar="DIR",
+                   help="validation root(s); default: hold out --val-fraction of the training scenes")
+    d.add_argument("--layout", default="auto", choices=("auto", "ps_wild", "ps_mix", "ps_perp"))
+    d.add_argument("--val-fraction", type=float, default=0.02)
+    d.add_argument("--max-val-scenes", type=int, default=32)
+    d.add_argument("--image-size", type=int, default=None, metavar="S",
+                   help="resize scenes to S x S (default: keep each scene's size)")
+    d.add_argument("--num-images", type=_num_images, default=(3, 6), metavar="MIN-MAX",
+                   help="images per scene, drawn per batch (default 3-6)")
+    d.add_argument("--val-num-images", type=int, default=6)
+    d.add_argument("--no-augment", dest="augment", action="store_false",
+                   help="no flips/transposes, max normalisation only")
+    d.add_argument("--colour-swap", action="store_true", help="also permute RGB channels at random")
+    d.add_argument("--normalisation", default="random", choices=("random", "max", "mean"))
+    d.add_argument("--workers", type=int, default=2, help="DataLoader worker processes per rank")
+
+    m = p.add_argument_group("model")
+    m.add_argument("--preset", default="paper", help="model preset (paper, tiny, micro, ...)")
+    m.add_argument("--init", default=None, metavar="PATH",
+                   help="start from weights: official ckpt.pytmodel, .safetensors, VGGT-1B model.pt")
+    m.add_argument("--freeze", action="append", default=[], metavar="MODULE",
+                   help="also freeze a submodule: encoder, geometry, light, light.projector, decoder, ... "
+                        "(repeat or comma-separate; the VGGT backbone is always frozen)")
+    m.add_argument("--dropout", type=float, default=None, help="override the decoder dropout")
+
+    o = p.add_argument_group("optimisation")
+    o.add_argument("--out", required=True, metavar="RUN_DIR")
+    o.add_argument("--steps", type=int, default=None, help="total optimiser steps (overrides --epochs)")
+    o.add_argument("--epochs", type=int, default=30)
+    o.add_argument("--batch-size", type=int, default=2, help="scenes per batch and process")
+    o.add_argument("--pixel-samples", type=int, default=2048, help="sampled pixels per scene at training")
+    o.add_argument("--val-pixel-samples", type=int, default=10000, help="pixels per decoder chunk at validation")
+    o.add_argument("--lr", type=float, default=1.0e-4)
+    o.add_argument("--weight-decay", type=float, default=0.05)
+    o.add_argument("--lr-decay", type=float, default=0.8)
+    o.add_argument("--decay-every", type=float, default=10.0, metavar="EPOCHS")
+    o.add_argument("--warmup-epochs", type=float, default=1.0)
+    o.add_argument("--grad-clip", type=float, default=None)
+    o.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
+    o.add_argument("--seed", type=int, default=0)
+
+    r = p.add_argument_group("run")
+    r.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoints/last.pt")
+    r.add_argument("--ckpt-every", type=int, default=1000, metavar="STEPS")
+    r.add_argument("--log-every", type=int, default=10, metavar="STEPS")
+    r.add_argument("--val-every", type=int, default=None, metavar="STEPS",
+                   help="validate every N steps (default: each epoch end; 0: never)")
+    r.add_argument("--save-frozen", action="store_true", help="also store frozen weights in checkpoints")
+    r.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    r.add_argument("--deterministic", action="store_true", help="torch.use_deterministic_algorithms (GPU)")
+    r.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    r.add_argument("--no-progress", dest="progress", action="store_false")
+    p.set_defaults(func=run)
+    return p
+
+
+def config_from_args(args: argparse.Namespace):
+    """argparse namespace -> :class:`geoprior.train.TrainConfig`."""
+    from .loop import TrainConfig
+
+    freeze = tuple(name.strip() for item in args.freeze for name in item.split(",") if name.strip())
+    return TrainConfig(
+        data=tuple(args.data), out=args.out, preset=args.preset, layout=args.layout, val_data=tuple(args.val_data),
+        val_fraction=args.val_fraction, max_val_scenes=args.max_val_scenes, image_size=args.image_size,
+        num_images=args.num_images, val_num_images=args.val_num_images, batch_size=args.batch_size,
+        pixel_samples=args.pixel_samples, val_pixel_samples=args.val_pixel_samples, lr=args.lr,
+        weight_decay=args.weight_decay, lr_decay=args.lr_decay, decay_every_epochs=args.decay_every,
+        warmup_epochs=args.warmup_epochs, epochs=args.epochs, steps=args.steps, seed=args.seed,
+        augment=args.augment, colour_swap=args.colour_swap, normalisation=args.normalisation,
+        dropout=args.dropout, init=args.init, freeze=freeze, resume=args.resume, ckpt_every=args.ckpt_every,
+        log_every=args.log_every, val_every=args.val_every, save_frozen=args.save_frozen, workers=args.workers,
+        device=args.device, precision=args.precision, grad_clip=args.grad_clip, deterministic=args.deterministic,
+        num_threads=args.threads, progress=args.progress,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``geoprior train``: configure logging (rank 0 at INFO), train, print where results are."""
+    from .loop import train
+
+    if not logging.getLogger().handlers:
+        rank = int(os.environ.get("RANK", "0"))
+        logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING,
+                            format=f"%(asctime)s [rank {rank}] %(levelname)s %(name)s: %(message)s")
+    result = train(config_from_args(args))
+    logging.getLogger(__name__).info("finished at step %d: last loss %s, val MAE %s; weights in %s",
+                                     result.step, result.loss, result.val_mae, result.run_dir / "model.safetensors")
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="geoprior")
+    register(parser.add_subparsers(required=True))
+    arguments = parser.parse_args()
+    raise SystemExit(arguments.func(arguments))
