@@ -40,8 +40,9 @@ class GraftedNetwork(nn.Module):
     images [B, K, 3, H, W] in [0, 1] -> [B, K, C, H/2, W/2]). State-dict keys: ``host.<baseline keys>``
     (unchanged names and shapes), ``host.<widened layer>.*_extra`` (new) and ``geometry.*``.
 
-    Freezing policy: the geometry branch never trains here (no grad, always eval, run under ``no_grad``);
-    the baseline trains only when ``train_baseline``; the new ``*_extra`` tensors always train.
+    Freezing policy: the geometry backbone never trains (no grad, always eval, run without autograd); its
+    projector trains only after ``set_trainable(..., projector=True)``; the baseline trains only when
+    ``train_baseline``; the new ``*_extra`` tensors always train.
     """
 
     def __init__(self, host: nn.Module, geometry: nn.Module, *, geometry_resolution: int | tuple[int, int],
@@ -86,7 +87,7 @@ class GraftedNetwork(nn.Module):
             x = F.interpolate(x, size=self.geometry_resolution, mode="bilinear", align_corners=False,
                               antialias=shrink)
         self.geometry.eval()
-        with torch.no_grad():
+        with torch.set_grad_enabled(torch.is_grad_enabled() and self.train_projector):
             maps = self.geometry(x.unflatten(0, (B, K)))
         if size is not None and tuple(size) != tuple(maps.shape[-2:]):
             maps = F.interpolate(maps.flatten(0, 1), size=tuple(size), mode="bilinear", align_corners=False)
@@ -105,9 +106,17 @@ class GraftedNetwork(nn.Module):
         self._handles.clear()
 
     # --- freezing policy -----------------------------------------------------------------------------
-    def set_trainable(self, *, baseline: bool) -> "GraftedNetwork":
-        """Geometry frozen; baseline tensors trainable iff ``baseline``; new ``*_extra`` tensors trainable."""
+    def set_trainable(self, *, baseline: bool, projector: bool = False) -> "GraftedNetwork":
+        """Geometry backbone frozen; its DPT projector trainable iff ``projector`` (useful when the projector is
+        fresh, e.g. VGGT-1B weights, which carry no 128-channel projector); baseline tensors trainable iff
+        ``baseline``; new ``*_extra`` tensors always trainable."""
         self.geometry.requires_grad_(False)
+        projector_module = getattr(self.geometry, "projector", None)
+        if projector and projector_module is None:
+            raise ValueError("this geometry branch has no 'projector' to train")
+        if projector:
+            projector_module.requires_grad_(True)
+        self.train_projector = projector
         self.geometry.eval()
         self.host.requires_grad_(baseline)
         for p in extra_parameters(self.host):

@@ -111,6 +111,7 @@ def worker(args: argparse.Namespace) -> None:
     from geoprior.checkpoint import save_safetensors
 
     torch.set_num_threads(args.threads)
+    args.mode = args.worker
     dtype = torch.bfloat16 if args.mode == "bf16" else torch.float32
     weights = Path(args.weights)
     if weights.exists():

@@ -29,13 +29,17 @@ class AggregatorConfig:
 
 @dataclass(frozen=True)
 class DPTConfig:
-    """Feature-only DPT projector; ``layer_indices`` pick the aggregator layers it reads."""
+    """Feature-only DPT projector; ``layer_indices`` pick the aggregator layers it reads.
+
+    ``frames_chunk_size`` images are projected at a time (the official code uses 8; the result does not
+    depend on it, only the memory does).
+    """
 
     features: int = 128
     out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024)
     layer_indices: tuple[int, int, int, int] = (4, 11, 17, 23)
     down_ratio: int = 2
-    frames_chunk_size: int = 8
+    frames_chunk_size: int = 2
 
 
 @dataclass(frozen=True)

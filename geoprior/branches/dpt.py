@@ -24,7 +24,7 @@ class ResidualConvUnit(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         x = F.relu(x)
-        return self.conv2(F.relu(self.conv1(x))) + x
+        return self.conv2(self.conv1(x).relu_()).add_(x)
 
 
 class FeatureFusionBlock(nn.Module):
@@ -57,7 +57,7 @@ class DPTHead(nn.Module):
 
     def __init__(self, dim_in: int, *, features: int = 128, out_channels: Sequence[int] = (256, 512, 1024, 1024),
                  layer_indices: Sequence[int] = (4, 11, 17, 23), patch_size: int = 14, down_ratio: int = 2,
-                 frames_chunk_size: int = 8, device=None, dtype=None) -> None:
+                 frames_chunk_size: int = 2, device=None, dtype=None) -> None:
         super().__init__()
         factory = {"device": device, "dtype": dtype}
         if len(out_channels) != 4 or len(layer_indices) != 4:

@@ -58,24 +58,35 @@ class PixelDecoder(nn.Module):
     def observation_patch(self) -> int:
         return self.cfg.patch_size if self.cfg.embedding == "patch" else 1
 
+    #: per-pixel stages run on at most this many (pixel, image) rows at a time; exact, it only bounds memory
+    rows_per_batch: int = 4096
+
+    def _per_pixel(self, glc: Tensor, observations: Tensor) -> tuple[Tensor | None, Tensor]:
+        """Set attention over the K images of each pixel, both passes. [M, K, C] -> ([M, D] base | None, [M, D] fine)."""
+        base = self.glc_aggregation_base(self.glc_upsample_base(glc)) if self.dual else None
+        e = self.img_embedding(observations)
+        up = self.glc_upsample(torch.cat((e, glc), dim=-1))
+        return base, self.glc_aggregation(torch.cat((e, up), dim=-1))
+
     def decode_features(self, glc_ids: Tensor, observations: Tensor) -> dict[str, Tensor]:
         """Normals of G pixel sets of N pixels each.
 
         Shapes: glc_ids [G, N, K, C_glc], observations [G, N, K, C_obs] -> dict of [G, N, 3]:
         ``normal`` (unit), ``fine_raw`` and, for the dual decoder, ``base`` (unit) and ``base_raw``.
+        The per-pixel stages run in slices of ``rows_per_batch`` rows; the regressors attend across all N pixels.
         """
         G, N, K = glc_ids.shape[:3]
         glc = glc_ids.reshape(G * N, K, -1)
+        obs = observations.reshape(G * N, K, -1)
+        step = max(1, self.rows_per_batch // K)
+        parts = [self._per_pixel(glc[i:i + step], obs[i:i + step]) for i in range(0, G * N, step)]
+        x = torch.cat([p[1] for p in parts]).view(G, N, -1)
         out: dict[str, Tensor] = {}
         if self.dual:
-            x = self.glc_aggregation_base(self.glc_upsample_base(glc))
-            out["base_raw"] = self.regressor_base(x.view(G, N, -1))
+            out["base_raw"] = self.regressor_base(torch.cat([p[0] for p in parts]).view(G, N, -1))
             out["base"] = unit(out["base_raw"])
-        e = self.img_embedding(observations.reshape(G * N, K, -1))
-        up = self.glc_upsample(torch.cat((e, glc), dim=-1))
-        x = self.glc_aggregation(torch.cat((e, up), dim=-1)).view(G, N, -1)
-        if self.dual:
             x = torch.cat((x, out["base"]), dim=-1)
+        del parts
         out["fine_raw"] = self.regressor(x)
         out["normal"] = unit(out["fine_raw"])
         return out

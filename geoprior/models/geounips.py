@@ -178,5 +178,4 @@ class GeoUniPS(nn.Module):
                     self(images[b:b + 1, :n], mask[b:b + 1], generator=gen,
                          chunks=None if chunks is None else [chunks[b]], **kw)
                     for b, n in enumerate(counts)])
-        glc = self.encode(images, mask)
-        return self.decode(glc, images, mask, generator=generator, chunks=chunks, **kw)
+        return self.decode(self.encode(images, mask), images, mask, generator=generator, chunks=chunks, **kw)
