@@ -18,7 +18,7 @@ from torch import Tensor, nn
 
 from geoprior.checkpoint import CheckpointError, check_state_dict, load_strict, read_state_dict, save_safetensors
 
-from .widen import extra_parameter_names, extra_parameters
+from .widen import extra_parameter_names, extra_parameters, get_module, widen_attention_block
 
 __all__ = ["GraftedNetwork", "save_grafted", "load_grafted", "split_counts"]
 
@@ -181,3 +181,24 @@ def load_grafted(model: GraftedNetwork, path_or_state: str | Path | Mapping[str,
         sd.update({f"geometry.{k}": v for k, v in model.geometry.state_dict().items()})
     load_strict(model, sd, source=source)
     return model
+
+
+#: First set-attention blocks that read the GLC in SDM-UniPS-family decoders.
+UPSAMPLE_BLOCK = "glc_upsample.comm.enc.0.mab"
+AGGREGATION_BLOCK = "glc_aggregation.aggregation.enc.0.mab"
+
+
+def widen_glc_consumers(net: nn.Module, required: Sequence[str], extra: int, *, widen_aggregation: bool) -> int:
+    """Check ``net`` has every attribute path in ``required``, then widen ``UPSAMPLE_BLOCK`` (and, with
+    ``widen_aggregation``, ``AGGREGATION_BLOCK``) by ``extra`` zero-initialised input channels.
+
+    Returns the upsampling block's original input width.
+    """
+    for path in required:
+        get_module(net, path)  # raises with the path that is missing
+    mab = get_module(net, UPSAMPLE_BLOCK)
+    base_in = mab.fc_q.in_features
+    widen_attention_block(mab, extra)
+    if widen_aggregation:
+        widen_attention_block(get_module(net, AGGREGATION_BLOCK), extra)
+    return base_in

@@ -35,14 +35,11 @@ from geoprior.context import smooth_glc, smoothing_kernel_size
 from geoprior.decoder import GLCAggregation, GLCUpsample, gather_pixels, masked_indices, split_into_chunks
 from geoprior.layers import CommunicationBlock
 
-from .grafting import GraftedNetwork
-from .widen import get_module, widen_attention_block
+from .grafting import AGGREGATION_BLOCK, UPSAMPLE_BLOCK, GraftedNetwork, widen_glc_consumers
 
 __all__ = ["LinoUniPSStandIn", "GraftedLinoUniPS", "graft", "filter_lino_unips", "load_lino_unips",
            "UPSAMPLE_BLOCK", "AGGREGATION_BLOCK", "DECODER_PREFIXES"]
 
-UPSAMPLE_BLOCK = "glc_upsample.comm.enc.0.mab"
-AGGREGATION_BLOCK = "glc_aggregation.aggregation.enc.0.mab"
 DECODER_PREFIXES = ("glc_upsample.", "glc_aggregation.", "img_embedding.", "regressor.")
 _REQUIRED = ("image_encoder", "img_embedding", "glc_upsample", "glc_aggregation", "regressor", UPSAMPLE_BLOCK,
              AGGREGATION_BLOCK)
@@ -162,14 +159,7 @@ class GraftedLinoUniPS(GraftedNetwork):
 
     def __init__(self, net: nn.Module, geometry: nn.Module, *, geometry_resolution: int | tuple[int, int] = 518,
                  widen_aggregation: bool = False, train_baseline: bool = False, input_scaling: str = "max") -> None:
-        for path in _REQUIRED:
-            get_module(net, path)
-        extra = int(geometry.out_channels)
-        mab = get_module(net, UPSAMPLE_BLOCK)
-        base_in = mab.fc_q.in_features
-        widen_attention_block(mab, extra)
-        if widen_aggregation:
-            widen_attention_block(get_module(net, AGGREGATION_BLOCK), extra)
+        base_in = widen_glc_consumers(net, _REQUIRED, int(geometry.out_channels), widen_aggregation=widen_aggregation)
         super().__init__(net, geometry, geometry_resolution=geometry_resolution, train_baseline=train_baseline,
                          input_scaling=input_scaling)
         self.base_in, self.widen_aggregation = base_in, widen_aggregation

@@ -18,7 +18,6 @@ import sys
 import tempfile
 import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -179,6 +178,18 @@ def sweep_worker(args: argparse.Namespace) -> None:
     json.dump(rows, open(args.out, "w"))
 
 
+def gemm_rate(dtype: torch.dtype, threads: int) -> float:
+    """Best GFLOP/s of a [2748, 1024] x [1024, 4096] matrix product (the aggregator's MLP shape)."""
+    torch.set_num_threads(threads)
+    x, w = torch.randn(2748, 1024, dtype=dtype), torch.randn(4096, 1024, dtype=dtype)
+    best = 0.0
+    for _ in range(3):
+        t0 = time.perf_counter()
+        torch.nn.functional.linear(x, w)
+        best = max(best, 2 * 2748 * 1024 * 4096 / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
 def _run(mode: str, args, tmp: Path, weights: Path) -> dict:
     out = tmp / f"{mode}.json"
     cmd = [sys.executable, __file__, "--worker", mode, "--weights", str(weights), "--out", str(out),
@@ -193,6 +204,7 @@ def main() -> None:
     p.add_argument("--k-sweep", action="store_true")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--K", type=int, default=2)
+    p.add_argument("--force-bf16", action="store_true", help="run bf16 even where it is slower than fp32")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     p.add_argument("--weights", help="safetensors cache of the random fp32 weights (made on first use)")
     p.add_argument("--out", help=argparse.SUPPRESS)
@@ -204,8 +216,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
         weights = Path(args.weights) if args.weights else tmp / "paper_random.safetensors"
+        rates = {"fp32": gemm_rate(torch.float32, args.threads), "bf16": gemm_rate(torch.bfloat16, args.threads)}
+        print(f"matrix-product rate on this CPU ({args.threads} threads): fp32 {rates['fp32']:.0f} GFLOP/s, "
+              f"bf16 {rates['bf16']:.0f} GFLOP/s ({torch.backends.cpu.get_cpu_capability()})")
+        modes = ["fp32"] + [m for m in args.modes.split(",") if m != "fp32"]
+        if "bf16" in modes and rates["bf16"] < rates["fp32"] and not args.force_bf16:
+            modes.remove("bf16")
+            print("bf16 skipped: this CPU has no native bfloat16 matrix unit, bf16 would be slower than fp32 "
+                  "(--force-bf16 runs it anyway)")
         results = {}
-        for mode in ["fp32"] + [m for m in args.modes.split(",") if m != "fp32"]:
+        for mode in modes:
             results[mode] = _run(mode, args, tmp, weights)
         print(f"\nGeoUniPS 'paper' forward, K={args.K}, 518² encoder, 512² decoder, "
               f"{results['fp32']['pixels']} masked px in {len(results['fp32']['chunks'])} chunks, "
@@ -226,8 +246,9 @@ def main() -> None:
                  for r in results.values()]
         print(f"| **total** | {sum(results['fp32']['tflop'].values()):.2f} | " + " | ".join(cells) + " |")
         for m, r in results.items():
-            print(f"{m}: weights {r['weights_gib']:.2f} GiB, peak RSS {r['peak_gib']:.2f} GiB, "
-                  f"peak above weights {r['peak_gib'] - r['weights_gib']:.2f} GiB")
+            print(f"{m}: weights {r['weights_gib']:.2f} GiB, RSS before the forward {r['rss_before_gib']:.2f} GiB "
+                  f"(weights + runtime), peak RSS {r['peak_gib']:.2f} GiB: {r['peak_gib'] - r['weights_gib']:.2f} GiB "
+                  f"above the weights, {r['peak_gib'] - r['rss_before_gib']:.2f} GiB of it for the forward")
         if "bf16" in results:
             a = torch.load(tmp / "fp32.json.normals.pt")
             b = torch.load(tmp / "bf16.json.normals.pt")

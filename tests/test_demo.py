@@ -3,7 +3,6 @@ import json
 
 import cv2
 import numpy as np
-import pytest
 
 from geoprior.cli import main
 from geoprior.synthetic import render_blob

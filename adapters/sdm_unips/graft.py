@@ -13,19 +13,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ..grafting import GraftedNetwork, split_counts
-from ..widen import get_module, widen_attention_block
+from ..grafting import AGGREGATION_BLOCK, UPSAMPLE_BLOCK, GraftedNetwork, split_counts, widen_glc_consumers
 
 __all__ = ["GraftedSDMUniPS", "graft", "UPSAMPLE_BLOCK", "AGGREGATION_BLOCK"]
 
-UPSAMPLE_BLOCK = "glc_upsample.comm.enc.0.mab"
-AGGREGATION_BLOCK = "glc_aggregation.aggregation.enc.0.mab"
 _REQUIRED = ("image_encoder", "glc_upsample", "glc_aggregation", "regressor", UPSAMPLE_BLOCK, AGGREGATION_BLOCK)
-
-
-def _check_anatomy(net: nn.Module) -> None:
-    for path in _REQUIRED:
-        get_module(net, path)  # raises with the path that is missing
 
 
 class GraftedSDMUniPS(GraftedNetwork):
@@ -38,13 +30,7 @@ class GraftedSDMUniPS(GraftedNetwork):
 
     def __init__(self, net: nn.Module, geometry: nn.Module, *, geometry_resolution: int | tuple[int, int] = 518,
                  widen_aggregation: bool = False, train_baseline: bool = False, input_scaling: str = "max") -> None:
-        _check_anatomy(net)
-        extra = int(geometry.out_channels)
-        mab = get_module(net, UPSAMPLE_BLOCK)
-        base_in = mab.fc_q.in_features
-        widen_attention_block(mab, extra)
-        if widen_aggregation:
-            widen_attention_block(get_module(net, AGGREGATION_BLOCK), extra)
+        base_in = widen_glc_consumers(net, _REQUIRED, int(geometry.out_channels), widen_aggregation=widen_aggregation)
         super().__init__(net, geometry, geometry_resolution=geometry_resolution, train_baseline=train_baseline,
                          input_scaling=input_scaling)
         self.base_in, self.widen_aggregation = base_in, widen_aggregation

@@ -173,7 +173,8 @@ def find_scenes(root: str | Path, layout: Layout | Literal["auto"] = "auto") -> 
     own = _scan(root, layout)
     if own is not None:
         return [own]
-    scenes = [s for s in (_scan(d, layout) for d in sorted(root.iterdir()) if d.is_dir()) if s is not None]
+    folders = [d for d in sorted(root.iterdir()) if d.is_dir() and not d.name.startswith(".")]  # skip .partial/
+    scenes = [s for s in (_scan(d, layout) for d in folders) if s is not None]
     if not scenes:
         raise ValueError(f"{root}: no {layout if layout != 'auto' else 'PS-Wild/PS-Mix/PS-Perp'} scene folders found")
     _logger.info("%s: %d scenes (%s)", root, len(scenes), ", ".join(sorted({s.layout for s in scenes})))
