@@ -95,7 +95,7 @@ def _run(args: argparse.Namespace) -> int:
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"geoprior demo: error: {err}", file=sys.stderr)
         return 1
-    print(f"\n| method | MAE (deg) | time (s) |\n|---|---|---|")
+    print("\n| method | MAE (deg) | time (s) |\n|---|---|---|")
     for name, r in results["methods"].items():
         print(f"| {name} | {r['mae_deg']:.2f} | {r['time_s']:.2f} |")
     print(f"\nwrote {args.out}/summary.png (inputs, ground truth, normal and error maps) and results.json")
