@@ -116,6 +116,17 @@ def _format_list(text: str) -> list[str]:
 DEMO_WEIGHTS = Path(__file__).resolve().parent / "weights" / "demo.safetensors"
 
 
+def inference_defaults(checkpoint: str | Path | None) -> dict[str, int]:
+    """Working-resolution defaults of a checkpoint: its sidecar ``<name>.json`` "inference" entry (the shipped
+    demo model was trained at 64²), else the official 512 / 512."""
+    defaults = {"max_res": 512, "tile_size": 512}
+    sidecar = Path(checkpoint).with_suffix(".json") if checkpoint else None
+    if sidecar is not None and sidecar.is_file():
+        defaults.update({k: int(v) for k, v in json.loads(sidecar.read_text()).get("inference", {}).items()
+                         if k in defaults})
+    return defaults
+
+
 def default_checkpoint() -> Path | None:
     """The checkpoint used when ``--checkpoint`` is not given: the small demo model shipped in the package
     (``geoprior/weights/demo.safetensors``; trained on our synthetic scenes, see docs/demo_model.md), if present."""
@@ -211,10 +222,10 @@ def load_model(checkpoint: str | Path | None, preset: str | None = None, *, rand
     """
     if preset is not None and preset not in list_presets():
         raise CLIError(f"unknown preset {preset!r}; known: {', '.join(list_presets())}")
-    path = Path(checkpoint) if checkpoint is not None else default_checkpoint()
+    if checkpoint is not None and random_weights:
+        raise CLIError("--random-weights and --checkpoint exclude each other")
+    path = Path(checkpoint) if checkpoint is not None else (None if random_weights else default_checkpoint())
     if path is not None:
-        if random_weights:
-            raise CLIError("--random-weights and --checkpoint exclude each other")
         sd = _read_geounips(path)
         name = _pick_preset(path, sd, preset)
         model = GeoUniPS.from_preset(name)
@@ -239,8 +250,10 @@ def _make_predictor(args: argparse.Namespace) -> tuple[Predictor, dict[str, Any]
     device = _resolve_device(args.device)
     model, source = load_model(args.checkpoint, args.preset, random_weights=args.random_weights, seed=args.seed[0]
                                if isinstance(args.seed, list) else args.seed)
-    predictor = Predictor(model, device=device, dtype=_DTYPES[args.dtype], max_res=args.max_res,
-                          tile_size=args.tile_size, scalable=args.scalable, pixel_samples=args.pixel_samples)
+    defaults = inference_defaults(source.get("checkpoint"))
+    predictor = Predictor(model, device=device, dtype=_DTYPES[args.dtype],
+                          max_res=args.max_res or defaults["max_res"], tile_size=args.tile_size or defaults["tile_size"],
+                          scalable=args.scalable, pixel_samples=args.pixel_samples)
     return predictor, source
 
 
@@ -481,9 +494,10 @@ def _model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None
                        help="no checkpoint: fresh random weights of --preset (smoke tests only; meaningless normals)")
     group.add_argument("--device", default="auto", help="cpu, cuda, cuda:1, mps, ... (default: cuda, else mps, else cpu)")
     group.add_argument("--dtype", choices=sorted(_DTYPES), default="float32")
-    group.add_argument("--max-res", type=_positive_int, default=512, help="cap of the working resolution (512)")
-    group.add_argument("--tile-size", type=_positive_int, default=512,
-                       help="working-size step and scalable tile (official 512)")
+    group.add_argument("--max-res", type=_positive_int, default=None,
+                       help="cap of the working resolution (default 512, or the checkpoint's own setting)")
+    group.add_argument("--tile-size", type=_positive_int, default=None,
+                       help="working-size step and scalable tile (default: official 512, or the checkpoint's own)")
     group.add_argument("--pixel-samples", type=_positive_int, default=10000, help="decoder chunk size (10000)")
     group.add_argument("--scalable", action="store_true", help="polyphase tiles: network memory independent of size")
     group.add_argument("--protocol", choices=("auto", "mask", "gt_valid"), default="auto",

@@ -40,7 +40,7 @@ def _error_bgr(err: np.ndarray, mask: np.ndarray, vmax: float = 30.0) -> np.ndar
 def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed: int = 0,
              overwrite: bool = False, device: str = "cpu") -> dict:
     """Run the demo into ``out``; returns the results dict (also written to ``out/results.json``)."""
-    from .cli import default_checkpoint, load_model
+    from .cli import default_checkpoint, inference_defaults, load_model
     from .eval import angular_error_map, mean_angular_error
     from .eval.runner import run_object
     from .io import read_object, write_error_map, write_normal_png, write_tiled_preview
@@ -62,10 +62,10 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
     methods: list[tuple[str, Predictor | None]] = [("woodham", None)]
     ckpt = checkpoint or default_checkpoint()
     if ckpt is not None:
-        model, info = load_model(ckpt)
-        meta = info.get("inference", {}) if isinstance(info, dict) else {}
-        methods.append(("geounips", Predictor(model, device=device, tile_size=int(meta.get("tile_size", size)),
-                                              max_res=int(meta.get("max_res", size)))))
+        model, _ = load_model(ckpt)
+        settings = inference_defaults(ckpt) if (Path(ckpt).with_suffix(".json")).is_file() else \
+            {"max_res": size, "tile_size": size}
+        methods.append(("geounips", Predictor(model, device=device, **settings)))
     else:
         print("no GeoUniPS weights found (no --checkpoint, no shipped demo model): running Woodham only",
               file=sys.stderr)

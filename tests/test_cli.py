@@ -93,11 +93,18 @@ def save_micro_checkpoint(path: Path, *, prefix: str = "module.") -> Path:
 # --------------------------------------------------------------------------------------------- parser
 
 
-def test_parser_has_the_commands_and_default_checkpoint_is_none() -> None:
+def test_parser_has_the_commands_and_the_shipped_demo_model_loads() -> None:
+    from geoprior.cli import inference_defaults, load_model
+
     parser = build_parser()
     commands = next(a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    assert {"predict", "eval", "convert", "info"} <= set(commands)
-    assert default_checkpoint() is None
+    assert {"predict", "eval", "convert", "info", "demo", "render", "train"} <= set(commands)
+    ckpt = default_checkpoint()
+    assert ckpt is not None and ckpt.name == "demo.safetensors" and ckpt.stat().st_size < 20 * 2**20
+    assert inference_defaults(ckpt) == {"max_res": 64, "tile_size": 64}
+    assert inference_defaults(None) == {"max_res": 512, "tile_size": 512}
+    model, source = load_model(None)
+    assert source["preset"] == "micro" and source["checkpoint"] == str(ckpt) and not source["random_weights"]
 
 
 def test_plugin_subcommand_is_registered(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -181,7 +188,11 @@ def test_predict_folder_of_objects_continues_after_a_failure(tmp_path: Path,
     assert json.loads((out / "a_good" / "result.json").read_text())["mae_deg"] is None
 
 
-def test_predict_requires_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_predict_requires_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    import geoprior.cli
+
+    monkeypatch.setattr(geoprior.cli, "default_checkpoint", lambda: None)  # as in a build without the demo model
     obj = write_sphere_object(tmp_path / "sphere.data", num_images=3)
     status, _, stderr = run_cli(capsys, "predict", obj, "-o", tmp_path / "out", "--preset", "micro")
     assert status == 1 and "no checkpoint" in stderr and "--random-weights" in stderr
