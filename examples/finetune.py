@@ -3,7 +3,7 @@
 Wraps geoprior's SDM-UniPS-compatible network (or your SDM-UniPS checkpoint, ``--checkpoint``) with a
 ``GeometryBranch`` through ``geoprior_adapters.sdm_unips.graft``: the grafted network starts from exactly
 the baseline's output, then trains on generated scenes. By default everything runs on CPU in a few
-minutes and prints the training loss falling and the validation mean angular error (MAE) improving.
+minutes (about 4 on 2 cores) and prints the training loss falling and the validation mean angular error (MAE) improving.
 
     python examples/finetune.py                               # random SDM-UniPS + micro geometry branch
     python examples/finetune.py --checkpoint sdm_unips.pytmodel --vggt VGGT-1B/model.pt --steps 2000
@@ -62,7 +62,7 @@ def masked_loss_and_mae(pred: torch.Tensor, batch: list[dict[str, torch.Tensor]]
     mask = F.interpolate(torch.stack([s["mask"] for s in batch]), size=size, mode="nearest")[:, 0] > 0
     p, g = pred.permute(0, 2, 3, 1)[mask], gt.permute(0, 2, 3, 1)[mask]
     cos = (F.normalize(p, dim=-1) * F.normalize(g, dim=-1)).sum(-1).clamp(-1, 1)
-    return F.mse_loss(p, g), float(torch.rad2deg(torch.acos(cos)).mean())
+    return F.mse_loss(p, g), float(torch.rad2deg(torch.acos(cos.detach())).mean())
 
 
 @torch.no_grad()
@@ -83,7 +83,7 @@ def main() -> None:
     p.add_argument("--checkpoint", help="SDM-UniPS weights (official keys); default: random initialisation")
     p.add_argument("--vggt", help="VGGT-1B model.pt for the geometry backbone (paper size); default: micro preset")
     p.add_argument("--data", help="folder of PS-Perp scenes (geoprior render); default: generated blobs")
-    p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--steps", type=int, default=30)
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--scenes", type=int, default=32, help="training scenes")
     p.add_argument("--val-scenes", type=int, default=6)
