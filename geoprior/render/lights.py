@@ -19,6 +19,8 @@ import numpy as np
 
 from geoprior.render.camera import Camera
 
+from .files import list_files
+
 __all__ = [
     "HDRI_EXTENSIONS",
     "Light",
@@ -92,13 +94,7 @@ def _random_rotation_y_tilt(rng: np.random.Generator, max_tilt_deg: float = 30.0
 
 def list_hdri_files(folder: str | Path) -> list[Path]:
     """EXR/HDR files under ``folder`` (recursive), sorted."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: HDRI folder does not exist")
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in HDRI_EXTENSIONS)
-    if not files:
-        raise ValueError(f"{folder}: no {'/'.join(HDRI_EXTENSIONS)} files found")
-    return files
+    return list_files(folder, HDRI_EXTENSIONS, "HDRI")
 
 
 def environment_image(seed: int, height: int = 64) -> np.ndarray:

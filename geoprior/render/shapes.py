@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from .files import list_files
+
 __all__ = [
     "MESH_EXTENSIONS",
     "PROCEDURAL_SHAPES",
@@ -216,13 +218,7 @@ def make_shape(name: str, rng: np.random.Generator, *, resolution: int = 96) -> 
 
 def list_mesh_files(folder: str | Path) -> list[Path]:
     """OBJ/PLY files under ``folder`` (recursive), sorted, so a seed picks the same file on every machine."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: mesh folder does not exist")
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
-    if not files:
-        raise ValueError(f"{folder}: no {'/'.join(MESH_EXTENSIONS)} files found")
-    return files
+    return list_files(folder, MESH_EXTENSIONS, "mesh")
 
 
 def _spherical_uvs(vertices: np.ndarray) -> np.ndarray:
