@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from adapters_util import check_training_step, frozen_copy, read_key_listing
-from geoprior.branches import GeometryBranch
 from geoprior.checkpoint import CheckpointError
 from geoprior_adapters import load_grafted, save_grafted
 from geoprior_adapters.lino_unips import (DECODER_PREFIXES, LinoUniPSStandIn, filter_lino_unips, graft,
@@ -27,12 +26,6 @@ def test_stand_in_decoder_matches_official_listing():
 def net() -> LinoUniPSStandIn:
     torch.manual_seed(0)
     return LinoUniPSStandIn(pixel_samples=32, patch_size=PATCH).eval()
-
-
-@pytest.fixture(scope="module")
-def branch() -> GeometryBranch:
-    torch.manual_seed(1)
-    return GeometryBranch.from_preset("micro")
 
 
 @pytest.fixture(scope="module")

@@ -39,12 +39,6 @@ def net() -> SDMUniPSNet:
 
 
 @pytest.fixture(scope="module")
-def branch() -> GeometryBranch:
-    torch.manual_seed(1)
-    return GeometryBranch.from_preset("micro")
-
-
-@pytest.fixture(scope="module")
 def inputs() -> tuple:
     g = torch.Generator().manual_seed(2)
     I = torch.rand(1, 3, RES, RES, 3, generator=g) + 0.1

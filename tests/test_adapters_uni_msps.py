@@ -20,12 +20,6 @@ def net() -> UniMSPSStandIn:
 
 
 @pytest.fixture(scope="module")
-def branch() -> GeometryBranch:
-    torch.manual_seed(1)
-    return GeometryBranch.from_preset("micro")
-
-
-@pytest.fixture(scope="module")
 def x() -> tuple:
     g = torch.Generator().manual_seed(2)
     mask = torch.ones(1, 1, RES, RES, dtype=torch.bool)
