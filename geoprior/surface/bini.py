@@ -1,22 +1,33 @@
 """Masked least squares and bilateral normal integration (Cao et al., ECCV 2022), on one pixel graph.
 
-Written from the paper's equations. Every masked pixel p contributes, per image axis, a *forward* residual
-``facing_p (y[next] - y[p]) - b_p`` and a *backward* one ``facing_p (y[p] - y[prev]) - b_p`` (see
-:mod:`geoprior.surface.normals`), weighted ``w_p`` and ``1 - w_p``. Bilateral integration alternates
+Bilateral integration is written from the paper's equations. Every masked pixel p contributes, per image axis, a
+*forward* residual ``facing_p (y[next] - y[p]) - b_p`` and a *backward* one ``facing_p (y[p] - y[prev]) - b_p``
+(see :mod:`geoprior.surface.normals`), weighted ``w_p`` and ``1 - w_p``. It alternates
 
-1. solve the weighted least squares for y (warm-started conjugate gradients, or sparse LU when small);
+1. solve the weighted least squares for y (conjugate gradients warm-started from the last y, or sparse LU when
+   small);
 2. ``w_p = sigmoid(k * ((y[p] - y[prev])^2 - (y[next] - y[p])^2))``: the side that looks smoother wins,
 
 and stops when the weighted energy changes by less than ``tol`` (relative) from the previous iteration, or from the
-one before it (the weights of a few pixels can settle into flipping between two states; the last one is kept). Then, unlike
-the paper, one optional solve (``refine=True``) puts symmetric weights 1/2 back on every edge that is not a discontinuity
-(at least one side's weight >= CUT_WEIGHT): one-sided differences are first-order and biased where a smooth
-surface bends fast (a sphere's rim), the symmetric pair is second-order. It helps smooth objects and hurts at
-occluding contours over a background (where the one-sided choice is the point), so it is off by default. ``k = None``
-keeps every weight at 1/2: plain masked least squares (the ``"poisson"`` method), one solve. A pixel with a
-neighbour on one side only keeps weight 1/2 on it. Both residuals of an edge act on the same difference, so each
-edge reduces to one weight ``s_e`` and target: the system is a weighted graph Laplacian, solved for all
-components at once (they share no edge, so each keeps its own free constant).
+one before it (the weights of a few pixels can settle into flipping between two states; the last one is kept).
+
+Smooth edges use the *edge normal*. The one-sided residuals use one pixel's tangent plane per edge, which is
+first-order accurate and biased where a surface bends fast, e.g. a sphere's rim. On an edge that two pixels share
+smoothly, we use one residual ``F (y[q] - y[p]) - B`` with ``F = (facing_p + facing_q) / 2`` and
+``B = (b_p + b_q) / 2``, i.e. the tangent of the normal n_p + n_q. This is exact wherever the surface's section
+along the edge is a circular arc (spheres, under both cameras) and second-order elsewhere.
+
+- Least squares (the ``"poisson"`` method, ``k = None``) is this residual on every edge: one solve.
+- Bilateral integration with ``refine=True`` (the default of :func:`geoprior.surface.integrate`) adds one solve
+  after convergence that puts this residual back on every *smooth* edge. This step is our addition, not the
+  paper's. An edge counts as smooth when the converged step agrees with the edge normal's (within
+  ``SMOOTH_TOLERANCE`` pixels, or the same sign and within a factor ``SMOOTH_RATIO``). A depth step that only
+  the one-sided residuals explain (an occluding contour, the foot of a wall) keeps its bilateral weights.
+- ``refine=False`` is the paper's scheme as is.
+
+A pixel with a neighbour on one side only keeps weight 1/2 on it. Both residuals of an edge act on the same
+difference, so each edge reduces to one weight ``s_e`` and target. The system is a weighted graph Laplacian,
+solved for all components at once (they share no edge, so each keeps its own free constant).
 """
 
 from __future__ import annotations
@@ -39,6 +50,10 @@ _logger = logging.getLogger(__name__)
 CUT_WEIGHT = 0.1
 #: ... and the depth difference disagrees with both pixels' normals by more than this (pixel units).
 CUT_RESIDUAL = 1.0
+#: Refinement: an edge is smooth when its step and the edge normal's differ by at most this (pixels) ...
+SMOOTH_TOLERANCE = 0.5
+#: ... or have the same sign and differ by at most this factor.
+SMOOTH_RATIO = 3.0
 
 
 @dataclass
@@ -73,18 +88,35 @@ class _Edges:
         u = self.axis == 0
         self.b_p = np.where(u, b_u[self.p], b_v[self.p])
         self.b_q = np.where(u, b_u[self.q], b_v[self.q])
+        self.f_e, self.b_e = (self.f_p + self.f_q) / 2, (self.b_p + self.b_q) / 2  # the edge normal's equation
         self.num_pixels = graph.num_pixels
 
-    def system(self, alpha: np.ndarray, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(edge weights s [E], right-hand side [N]) of the weighted least squares."""
+    def system(self, alpha: np.ndarray, beta: np.ndarray, smooth: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """(edge weights s [E], right-hand side [N]) of the weighted least squares; ``smooth`` [E] bool edges
+        use the edge-normal residual (weight 1) instead of the one-sided pair."""
         s = alpha * self.f_p**2 + beta * self.f_q**2
         g = alpha * self.f_p * self.b_p + beta * self.f_q * self.b_q
+        if smooth is not None:
+            s = np.where(smooth, self.f_e**2, s)
+            g = np.where(smooth, self.f_e * self.b_e, g)
         N = self.num_pixels
         return s, np.bincount(self.q, g, N) - np.bincount(self.p, g, N)
 
-    def energy(self, y: np.ndarray, alpha: np.ndarray, beta: np.ndarray) -> float:
+    def energy(self, y: np.ndarray, alpha: np.ndarray, beta: np.ndarray, smooth: np.ndarray | None = None
+               ) -> float:
         delta = y[self.q] - y[self.p]
-        return float(np.sum(alpha * (self.f_p * delta - self.b_p) ** 2 + beta * (self.f_q * delta - self.b_q) ** 2))
+        one_sided = alpha * (self.f_p * delta - self.b_p) ** 2 + beta * (self.f_q * delta - self.b_q) ** 2
+        if smooth is not None:
+            one_sided = np.where(smooth, (self.f_e * delta - self.b_e) ** 2, one_sided)
+        return float(np.sum(one_sided))
+
+    def smooth(self, y: np.ndarray) -> np.ndarray:
+        """[E] bool: edges whose step in ``y`` agrees with the edge normal's (see SMOOTH_TOLERANCE, SMOOTH_RATIO)."""
+        delta = y[self.q] - y[self.p]
+        step = self.b_e / np.maximum(self.f_e, 1e-3)
+        small, large = np.minimum(np.abs(delta), np.abs(step)), np.maximum(np.abs(delta), np.abs(step))
+        return (np.abs(delta - step) <= SMOOTH_TOLERANCE) | ((delta * step > 0) & (large <= SMOOTH_RATIO * small))
 
     def weights(self, y: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
         """(alpha, beta) [E]: weight of p's forward and q's backward residual on each edge."""
@@ -117,7 +149,8 @@ def solve_weighted(
     tol: float = 1e-4,
     solver: SparseSolver | None = None,
     callback: Callable[[int, float], None] | None = None,
-    refine: bool = False,
+    refine: bool = True,
+    y0: np.ndarray | None = None,
 ) -> SolveResult:
     """Masked least squares (``k=None``) or bilateral integration with stiffness ``k`` (see module docstring).
 
@@ -133,20 +166,24 @@ def solve_weighted(
     laplacian = graph.laplacian()
     E = graph.p.size
     alpha = beta = np.full(E, 0.5)
-    y = np.zeros(graph.num_pixels)
+    everywhere = np.ones(E, bool)
     cg_steps = 0
 
-    def solve(alpha: np.ndarray, beta: np.ndarray, y0: np.ndarray) -> np.ndarray:
+    def solve(alpha: np.ndarray, beta: np.ndarray, smooth: np.ndarray | None, y0: np.ndarray) -> np.ndarray:
         nonlocal cg_steps
-        s, rhs = edges.system(alpha, beta)
+        s, rhs = edges.system(alpha, beta, smooth)
         shift = 1e-9 * (float(s.mean()) if E else 1.0) + 1e-300
         y_new, steps = solver.solve(laplacian.set(s, shift), rhs, y0)
         cg_steps += steps
         return y_new
 
     backend = solver.resolve(graph.num_pixels)
-    y = solve(alpha, beta, y)
-    energy = edges.energy(y, alpha, beta)
+    # iteration 1: least squares with edge normals (the "poisson" result, and bilateral integration's start)
+    first = everywhere if k is None else None
+    if y0 is not None and k is not None:
+        alpha, beta = edges.weights(y0, k)
+    y = solve(alpha, beta, first, np.zeros(graph.num_pixels))
+    energy = edges.energy(y, alpha, beta, first)
     energies = [energy]
     if callback is not None:
         callback(1, energy)
@@ -154,34 +191,37 @@ def solve_weighted(
         return SolveResult(y, 1, energy, energies, True, np.zeros(E, bool), cg_steps, backend)
 
     tiny = 1e-12 * max(graph.num_pixels, 1)
-    iteration, converged = 1, energy <= tiny
+    iteration, converged = 1, False
     while not converged and iteration < max_iter:
         alpha, beta = edges.weights(y, k)
-        y = solve(alpha, beta, y)
+        y = solve(alpha, beta, None, y)
         iteration += 1
         new_energy = edges.energy(y, alpha, beta)
         if not np.isfinite(new_energy):
             raise ConvergenceError(f"bilateral integration diverged (energy {new_energy}) at iteration {iteration}")
-        change = abs(energy - new_energy) / max(energy, tiny)
-        if len(energies) >= 2:
-            change = min(change, abs(energies[-2] - new_energy) / max(energies[-2], tiny))
+        if iteration >= 3:  # compare bilateral energies only (iteration 1 minimised another one)
+            change = abs(energy - new_energy) / max(energy, tiny)
+            if iteration >= 4:
+                change = min(change, abs(energies[-2] - new_energy) / max(energies[-2], tiny))
+            converged = change < tol
+        converged = converged or new_energy <= tiny
         energy = new_energy
         energies.append(energy)
         if callback is not None:
             callback(iteration, energy)
-        converged = change < tol or energy <= tiny
     if not converged:
-        change = abs(energies[-2] - energies[-1]) / max(energies[-2], tiny) if len(energies) > 1 else float("nan")
+        change = abs(energies[-2] - energies[-1]) / max(energies[-2], tiny) if len(energies) > 2 else float("nan")
         raise ConvergenceError(f"bilateral integration did not converge in {max_iter} iterations (last relative "
                                f"energy change {change:.2e} > tol {tol:g}); raise max_iter or tol")
+    smooth = None
     if refine:
-        smooth = np.maximum(alpha, beta) >= CUT_WEIGHT
-        alpha, beta = np.where(smooth, 0.5, alpha), np.where(smooth, 0.5, beta)
-        y = solve(alpha, beta, y)
+        smooth = edges.smooth(y)
+        y = solve(alpha, beta, smooth, y)
         iteration += 1
-        energy = edges.energy(y, alpha, beta)
+        energy = edges.energy(y, alpha, beta, smooth)
         energies.append(energy)
         if callback is not None:
             callback(iteration, energy)
+    cut = edges.cuts(y, alpha, beta) if smooth is None else edges.cuts(y, alpha, beta) & ~smooth
     _logger.info("bilateral integration: %d iterations, energy %.4g, %d CG steps", iteration, energy, cg_steps)
-    return SolveResult(y, iteration, energy, energies, True, edges.cuts(y, alpha, beta), cg_steps, backend)
+    return SolveResult(y, iteration, energy, energies, True, cut, cg_steps, backend)

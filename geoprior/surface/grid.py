@@ -7,8 +7,6 @@ for the whole solve, so re-weighting only rewrites its values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
@@ -21,38 +19,62 @@ def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return labels.astype(np.int32), int(count) - 1
 
 
-@dataclass
 class PixelGraph:
     """Masked pixels of an [H, W] grid.
 
-    index: [H, W] int64, 0..N-1 row-major inside the mask, -1 outside. rows, cols: [N] pixel coordinates.
-    p, q: [E] endpoints of every edge (u edges first, then v edges); axis: [E] 0 (along u) or 1 (along v);
-    num_u: number of u edges. labels: [N] component 1..C of each pixel; num_components: C.
+    mask: [H, W] bool. index: [H, W] int64, 0..N-1 row-major inside the mask, -1 outside. rows, cols: [N] pixel
+    coordinates. labels: [N] component 1..C of each pixel; num_components: C. Edges (built on first use): p, q [E]
+    endpoints of every edge (u edges first, then v edges); axis: [E] 0 (along u) or 1 (along v); num_u: number
+    of u edges.
     """
 
-    shape: tuple[int, int]
-    index: np.ndarray
-    rows: np.ndarray
-    cols: np.ndarray
-    p: np.ndarray
-    q: np.ndarray
-    num_u: int
-    labels: np.ndarray
-    num_components: int
+    def __init__(self, mask: np.ndarray) -> None:
+        self.mask = np.asarray(mask, dtype=bool)
+        self.shape: tuple[int, int] = self.mask.shape  # type: ignore[assignment]
+        flat = np.flatnonzero(self.mask)
+        self.rows, self.cols = np.divmod(flat, self.shape[1])
+        self.index = np.full(self.shape, -1, dtype=np.int64)
+        self.index.flat[flat] = np.arange(flat.size)
+        if self.mask.all():
+            self.labels, self.num_components = np.ones(flat.size, np.int32), 1
+        else:
+            labels, self.num_components = label_components(self.mask)
+            self.labels = labels.flat[flat]
+        self._edges: tuple[np.ndarray, np.ndarray, int] | None = None
 
     @classmethod
     def from_mask(cls, mask: np.ndarray) -> PixelGraph:
-        mask = np.asarray(mask, dtype=bool)
-        H, W = mask.shape
-        rows, cols = np.nonzero(mask)
-        index = np.full((H, W), -1, dtype=np.int64)
-        index[rows, cols] = np.arange(rows.size)
-        along_u = mask[:, :-1] & mask[:, 1:]
-        along_v = mask[:-1, :] & mask[1:, :]
-        p = np.concatenate([index[:, :-1][along_u], index[:-1, :][along_v]])
-        q = np.concatenate([index[:, 1:][along_u], index[1:, :][along_v]])
-        labels, count = label_components(mask)
-        return cls((H, W), index, rows, cols, p, q, int(along_u.sum()), labels[rows, cols], count)
+        return cls(mask)
+
+    def _build_edges(self) -> tuple[np.ndarray, np.ndarray, int]:
+        if self._edges is None:
+            mask, index = self.mask, self.index
+            along_u = mask[:, :-1] & mask[:, 1:]
+            along_v = mask[:-1, :] & mask[1:, :]
+            p = np.concatenate([index[:, :-1][along_u], index[:-1, :][along_v]])
+            q = np.concatenate([index[:, 1:][along_u], index[1:, :][along_v]])
+            self._edges = (p, q, int(along_u.sum()))
+        return self._edges
+
+    @property
+    def p(self) -> np.ndarray:
+        return self._build_edges()[0]
+
+    @property
+    def q(self) -> np.ndarray:
+        return self._build_edges()[1]
+
+    @property
+    def num_u(self) -> int:
+        return self._build_edges()[2]
+
+    @property
+    def num_edges(self) -> int:
+        """E, without building the edge lists: 4-neighbour pairs inside the mask."""
+        if self._edges is not None:
+            return int(self._edges[0].size)
+        m = self.mask
+        return int((m[:, :-1] & m[:, 1:]).sum() + (m[:-1, :] & m[1:, :]).sum())
 
     @property
     def num_pixels(self) -> int:

@@ -167,7 +167,7 @@ def integrate(
     method: Method = "bini",
     *,
     k: float = 2.0,
-    refine: bool = False,
+    refine: bool = True,
     max_iter: int = 150,
     tol: float = 1e-4,
     solver: str = "auto",
@@ -199,7 +199,7 @@ def integrate(
     field_ = gradient_field(unit_normals, mask, camera)
     if method == "fft":
         y, energy = solve_fft(graph, field_)
-        result = SolveResult(y, 1, energy, [energy], True, np.zeros(graph.p.size, bool), 0, "dct")
+        result = SolveResult(y, 1, energy, [energy], True, None, 0, "dct")
     else:
         sparse_solver = SparseSolver(solver)  # type: ignore[arg-type]
         result = solve_weighted(graph, field_, k=k if method == "bini" else None, max_iter=max_iter, tol=tol,
@@ -210,7 +210,10 @@ def integrate(
     depth = np.full((H, W), np.nan)
     depth[graph.rows, graph.cols] = _finish_components(graph, result.y, camera, field_.unit)
     points = points_from_depth(depth, camera)
-    cut_u, cut_v = graph.edge_maps(result.cut if result.cut is not None else np.zeros(graph.p.size, bool), False)
+    if result.cut is not None and result.cut.any():
+        cut_u, cut_v = graph.edge_maps(result.cut, False)
+    else:
+        cut_u, cut_v = np.zeros((H, max(W - 1, 0)), bool), np.zeros((max(H - 1, 0), W), bool)
     elapsed = time.perf_counter() - start
     _logger.info("%s: %s integration of %d pixels (%d components) in %.2f s, %d iterations", source, method,
                  graph.num_pixels, graph.num_components, elapsed, result.iterations)

@@ -1,14 +1,19 @@
 """Sparse symmetric solves ``L y = rhs`` for the integrators (scipy; pyamg, when installed, as preconditioner).
 
 Backends: ``"direct"`` (sparse LU, small problems), ``"amg"`` (conjugate gradients preconditioned by a pyamg
-smoothed-aggregation hierarchy, kept across re-weighted solves and rebuilt when it stops paying off) and ``"cg"``
+classical (Ruge-Stuben) hierarchy, which suits these M-matrices; kept across re-weighted solves and rebuilt when
+it stops paying off) and ``"cg"``
 (Jacobi-preconditioned conjugate gradients, no extra dependency, slow on large grids). ``"auto"`` picks direct
 up to 6 000 unknowns, then amg if pyamg imports, else cg. Memory of every backend is linear in the unknowns
 except direct (fill-in), which is why it is kept to small problems.
+
+Solves run with one BLAS thread (threadpoolctl, when installed): the vector operations of CG are memory-bound, and
+a second BLAS thread that has to wait for a busy core made a 128 x 128 solve ten times slower.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from typing import Literal
 
@@ -45,6 +50,15 @@ def _have_pyamg() -> bool:
     return True
 
 
+def _one_blas_thread():
+    """Context limiting BLAS to one thread (a no-op without threadpoolctl)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 class SparseSolver:
     """Repeated solves of SPD (or PSD with a consistent right-hand side) systems that share one pattern.
 
@@ -74,6 +88,10 @@ class SparseSolver:
 
     def solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, int]:
         """(solution [N], iterations: 1 for direct). ``matrix`` [N, N] CSR, may change between calls."""
+        with _one_blas_thread():
+            return self._solve(matrix, rhs, x0)
+
+    def _solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
         _, linalg = import_scipy()
         N = rhs.size
         backend = self.resolve(N)
@@ -112,9 +130,7 @@ class SparseSolver:
         import pyamg
 
         if self._hierarchy is None:
-            # "local" (Gershgorin) prolongation weights: no spectral-radius estimate, which dominated the setup
-            self._hierarchy = pyamg.smoothed_aggregation_solver(
-                matrix, symmetry="symmetric", max_coarse=500, smooth=("jacobi", {"weighting": "local"}))
+            self._hierarchy = pyamg.ruge_stuben_solver(matrix, max_coarse=100, coarse_solver="pinv")
             self.builds += 1
             self._fresh = True
         return self._hierarchy.aspreconditioner(cycle="V")

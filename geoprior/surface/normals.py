@@ -86,7 +86,9 @@ def check_normals(
         raise ValueError(f"back_facing must be 'error' or 'clamp', got {back_facing!r}")
     normals = normals.astype(np.float64)
     finite = np.isfinite(normals).all(axis=2)
-    length = np.sqrt(np.sum(np.where(finite[:, :, None], normals, 0.0) ** 2, axis=2))
+    if not finite.all():
+        normals = np.where(finite[:, :, None], normals, 0.0)  # NaN outside the mask must not leak into products
+    length = np.sqrt(np.einsum("ijk,ijk->ij", normals, normals))
     if mask is None:
         mask = finite & (length > 1e-6)
     else:
@@ -108,8 +110,7 @@ def check_normals(
         raise ValueError(f"{what}: the mask is empty, nothing to integrate")
     report = {"pixels": int(mask.sum()),
               "renormalised": int((mask & (np.abs(length - 1) > 1e-3)).sum()), "clamped": 0}
-    unit = np.zeros_like(normals)
-    unit[mask] = normals[mask] / length[mask, None]
+    unit = normals * (mask / np.where(mask, length, 1.0))[:, :, None]  # unit inside, 0 outside
     if report["renormalised"]:
         _logger.info("%s: normalised %d non-unit normals", source, report["renormalised"])
 

@@ -46,25 +46,33 @@ def solve_fft(graph: PixelGraph, field: GradientField) -> tuple[np.ndarray, floa
     facing = np.maximum(field.facing, MIN_FACING)
     grad_u = field.b_u / facing
     grad_v = field.b_v / facing
-    H, W = graph.shape
-    labels = np.zeros((H, W), np.int32)
-    labels[graph.rows, graph.cols] = graph.labels
     y = np.zeros(graph.num_pixels)
+    energy = 0.0
+    full = graph.num_components == 1 and graph.num_pixels == graph.mask.size
+    labels = None if full else np.zeros(graph.shape, np.int32)
+    if labels is not None:
+        labels[graph.rows, graph.cols] = graph.labels
     for c in range(1, graph.num_components + 1):
-        members = graph.labels == c
-        r, s = graph.rows[members], graph.cols[members]
-        r0, r1, c0, c1 = r.min(), r.max() + 1, s.min(), s.max() + 1
-        inside = labels[r0:r1, c0:c1] == c
-        if inside.size == 1:
-            continue
-        gu = np.where(inside, grad_u[r0:r1, c0:c1], 0.0)
-        gv = np.where(inside, grad_v[r0:r1, c0:c1], 0.0)
-        box = dct_poisson((gu[:, 1:] + gu[:, :-1]) / 2, (gv[1:, :] + gv[:-1, :]) / 2)
-        y[members] = box[r - r0, s - c0]
-    delta = y[graph.q] - y[graph.p]
-    axis = graph.axis
-    target = np.where(axis == 0, grad_u[graph.rows[graph.p], graph.cols[graph.p]]
-                      + grad_u[graph.rows[graph.q], graph.cols[graph.q]],
-                      grad_v[graph.rows[graph.p], graph.cols[graph.p]]
-                      + grad_v[graph.rows[graph.q], graph.cols[graph.q]]) / 2
-    return y, float(np.sum((delta - target) ** 2))
+        if full:  # the whole rectangle: no masking, no gathers
+            gu, gv, inside = grad_u, grad_v, None
+            box_rows = box_cols = slice(None)
+        else:
+            members = graph.labels == c
+            r, s = graph.rows[members], graph.cols[members]
+            box_rows, box_cols = slice(r.min(), r.max() + 1), slice(s.min(), s.max() + 1)
+            inside = labels[box_rows, box_cols] == c
+            if inside.size == 1:
+                continue
+            gu = np.where(inside, grad_u[box_rows, box_cols], 0.0)
+            gv = np.where(inside, grad_v[box_rows, box_cols], 0.0)
+        target_u, target_v = (gu[:, 1:] + gu[:, :-1]) / 2, (gv[1:, :] + gv[:-1, :]) / 2
+        box = dct_poisson(target_u, target_v)
+        miss_u = (box[:, 1:] - box[:, :-1] - target_u) ** 2
+        miss_v = (box[1:, :] - box[:-1, :] - target_v) ** 2
+        if inside is None:
+            y[:] = box.ravel()
+            energy += float(miss_u.sum() + miss_v.sum())
+        else:
+            y[members] = box[r - box_rows.start, s - box_cols.start]
+            energy += float(miss_u[inside[:, 1:] & inside[:, :-1]].sum() + miss_v[inside[1:, :] & inside[:-1, :]].sum())
+    return y, energy
