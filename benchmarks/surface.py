@@ -41,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine : {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPU(s), "
           f"load {os.getloadavg()[0]:.1f}")
     print()
-    print("| surface | size | method | masked px | time (s) | iterations | solver | peak MiB | bytes/px | RMSE % range |")
+    print("| surface | size | method | masked px | time (s) | iterations | solver | peak MiB | bytes/px "
+          "| RMSE % range |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     warmed = set()
     for name in args.surfaces.split(","):

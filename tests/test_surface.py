@@ -125,7 +125,7 @@ def test_least_squares_is_exact_on_a_sphere_and_the_paper_scheme_is_not() -> Non
     truth = hemisphere(64)
     exact = integrate(truth.normals, truth.mask, method="poisson")
     assert rel_rmse(exact, truth) < 1e-6  # edge normals: exact for circular sections, at any size
-    plain = integrate(truth.normals, truth.mask, method="bini", refine=False)  # the paper's one-sided scheme
+    plain = integrate(truth.normals, truth.mask, method="bini", scheme="paper")  # one-sided
     # measured 4.1 %: one-sided differences are biased at the steep rim (refinement removes it at 128 px)
     assert plain.converged and 0.02 <= rel_rmse(plain, truth) <= 0.05
     assert plain.iterations == len(plain.energies) and plain.iterations > 1
@@ -144,15 +144,17 @@ def test_perspective_sphere_at_600_px(method: str) -> None:
     np.testing.assert_allclose(P[:, 0] / -P[:, 2], (cols - truth.camera.cx) / 600.0, atol=1e-5)
 
 
-@pytest.mark.parametrize("size", [64, 128])
+@pytest.mark.parametrize("size", [64, 128, 256])
 def test_bilateral_keeps_the_box_edge_least_squares_smears(size: int) -> None:
     truth = plane_with_box(size)
     smooth = integrate(truth.normals, truth.mask, method="poisson")
     bilateral = integrate(truth.normals, truth.mask, method="bini", k=2.0)
     e_lsq, e_bini = rel_rmse(smooth, truth), rel_rmse(bilateral, truth)
-    # measured 8.0x (64 px) and 12.8x (128 px); at 256 px the paper's weights settle on the wrong side of the
-    # wall's foot and the advantage is lost (docs/performance.md)
+    # measured 8.6x, 16.4x and 30.8x; the paper's scheme: 2.1x, 2.1x, 0.9x; at 512 px ours also loses
+    # (docs/performance.md)
     assert e_bini * 5 <= e_lsq, (e_bini, e_lsq)
+    paper = integrate(truth.normals, truth.mask, method="bini", scheme="paper")
+    assert rel_rmse(paper, truth) > 2 * e_bini  # what the scheme's changes buy
     assert not smooth.discontinuity.any()
 
 

@@ -17,13 +17,24 @@ smoothly, we use one residual ``F (y[q] - y[p]) - B`` with ``F = (facing_p + fac
 ``B = (b_p + b_q) / 2``, i.e. the tangent of the normal n_p + n_q. This is exact wherever the surface's section
 along the edge is a circular arc (spheres, under both cameras) and second-order elsewhere.
 
-- Least squares (the ``"poisson"`` method, ``k = None``) is this residual on every edge: one solve.
-- Bilateral integration with ``refine=True`` (the default of :func:`geoprior.surface.integrate`) adds one solve
-  after convergence that puts this residual back on every *smooth* edge. This step is our addition, not the
-  paper's. An edge counts as smooth when the converged step agrees with the edge normal's (within
-  ``SMOOTH_TOLERANCE`` pixels, or the same sign and within a factor ``SMOOTH_RATIO``). A depth step that only
-  the one-sided residuals explain (an occluding contour, the foot of a wall) keeps its bilateral weights.
-- ``refine=False`` is the paper's scheme as is.
+Least squares (the ``"poisson"`` method, ``k = None``) is this residual on every edge: one solve.
+
+``scheme="paper"`` is Cao et al.'s scheme as is: start from weights 1/2 and re-weight until the energy settles.
+``scheme="geoprior"`` (the default) makes four changes. None of them is in the paper, and each was added for a
+failure we measured (docs/performance.md):
+
+1. The first weights come from the normals rather than 1/2. Each pixel leans toward the neighbour whose tangent
+   along the axis is closer to its own: ``w_p = sigmoid(NORMAL_STIFFNESS * (cos_next - cos_prev))``. A smooth
+   first solve puts the step of a wall's foot one pixel off, and the depth-based rule then keeps it there.
+2. An edge that both sides reject (alpha + beta < WEAK_FLOOR) keeps weight WEAK_FLOOR in total, split in the
+   ratio alpha : beta. Its step then follows the residual that is less rejected, not the solver's tiny
+   regularisation.
+3. The weights are damped: each iteration uses the mean of the new and the previous weights (DAMPING), so
+   pixels do not flip between two states.
+4. After convergence, one more solve puts the edge-normal residual back on every *smooth* edge. An edge counts as
+   smooth when its step agrees with the edge normal's: within ``SMOOTH_TOLERANCE`` pixels, or the same sign and
+   within a factor ``SMOOTH_RATIO``. A step that only the one-sided residuals explain (an occluding contour, the
+   foot of a wall) keeps its bilateral weights.
 
 A pixel with a neighbour on one side only keeps weight 1/2 on it. Both residuals of an edge act on the same
 difference, so each edge reduces to one weight ``s_e`` and target. The system is a weighted graph Laplacian,
@@ -35,6 +46,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -54,6 +66,17 @@ CUT_RESIDUAL = 1.0
 SMOOTH_TOLERANCE = 0.5
 #: ... or have the same sign and differ by at most this factor.
 SMOOTH_RATIO = 3.0
+#: scheme "geoprior": stiffness of the first, normal-based weights (cosines are dimensionless) ...
+NORMAL_STIFFNESS = 50.0
+#: ... the total weight an edge keeps when both of its sides reject it ...
+WEAK_FLOOR = 1e-3
+#: ... and the share of the previous weights in each iteration's.
+DAMPING = 0.5
+
+#: Relative residual of the re-weighting iterations' warm-started solves (the first and last use the solver's).
+INNER_RTOL = 1e-4
+
+Scheme = Literal["geoprior", "paper"]
 
 
 @dataclass
@@ -73,6 +96,10 @@ class SolveResult:
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+def _log_sigmoid(x: np.ndarray) -> np.ndarray:
+    return -np.logaddexp(0.0, -x)
 
 
 class _Edges:
@@ -118,18 +145,44 @@ class _Edges:
         small, large = np.minimum(np.abs(delta), np.abs(step)), np.maximum(np.abs(delta), np.abs(step))
         return (np.abs(delta - step) <= SMOOTH_TOLERANCE) | ((delta * step > 0) & (large <= SMOOTH_RATIO * small))
 
-    def weights(self, y: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
-        """(alpha, beta) [E]: weight of p's forward and q's backward residual on each edge."""
-        N = self.num_pixels
-        delta = y[self.q] - y[self.p]
-        forward = np.full((2, N), np.nan)
-        backward = np.full((2, N), np.nan)
-        forward[self.axis, self.p] = delta
-        backward[self.axis, self.q] = delta
+    def _per_pixel(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Edge values [E] -> (value of each pixel's forward edge, of its backward edge), [2 (axis), N], NaN where
+        the pixel has no such neighbour."""
+        forward = np.full((2, self.num_pixels), np.nan)
+        backward = np.full((2, self.num_pixels), np.nan)
+        forward[self.axis, self.p] = values
+        backward[self.axis, self.q] = values
+        return forward, backward
+
+    def _weights_from(self, logits: np.ndarray, floor: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per-pixel forward logits [2, N] (0 where a side is missing) -> (alpha, beta) [E], see the module
+        docstring (``floor`` > 0: change 2)."""
+        x_p, x_q = logits[self.axis, self.p], logits[self.axis, self.q]
+        alpha, beta = _sigmoid(x_p), _sigmoid(-x_q)
+        if floor > 0:
+            weak = alpha + beta < floor
+            share = _sigmoid(_log_sigmoid(x_p) - _log_sigmoid(-x_q))  # alpha / (alpha + beta), without underflow
+            alpha = np.where(weak, floor * share, alpha)
+            beta = np.where(weak, floor * (1.0 - share), beta)
+        return alpha, beta
+
+    def weights(self, y: np.ndarray, k: float, floor: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(alpha, beta) [E]: weight of p's forward and q's backward residual on each edge (the paper's rule)."""
+        forward, backward = self._per_pixel(y[self.q] - y[self.p])
         both = np.isfinite(forward) & np.isfinite(backward)
-        w = np.full((2, N), 0.5)
-        w[both] = _sigmoid(k * (backward[both] ** 2 - forward[both] ** 2))
-        return w[self.axis, self.p], 1.0 - w[self.axis, self.q]
+        logits = np.zeros_like(forward)
+        logits[both] = k * (backward[both] ** 2 - forward[both] ** 2)
+        return self._weights_from(logits, floor)
+
+    def normal_weights(self, floor: float) -> tuple[np.ndarray, np.ndarray]:
+        """First weights of scheme "geoprior": lean toward the neighbour whose tangent along the axis is closer."""
+        cosine = (self.f_p * self.f_q + self.b_p * self.b_q) / np.maximum(
+            np.hypot(self.f_p, self.b_p) * np.hypot(self.f_q, self.b_q), 1e-12)
+        forward, backward = self._per_pixel(cosine)
+        both = np.isfinite(forward) & np.isfinite(backward)
+        logits = np.zeros_like(forward)
+        logits[both] = NORMAL_STIFFNESS * (forward[both] - backward[both])
+        return self._weights_from(logits, floor)
 
     def cuts(self, y: np.ndarray, alpha: np.ndarray, beta: np.ndarray) -> np.ndarray:
         """Edges judged discontinuous: both weights small and the step unexplained by either normal."""
@@ -149,10 +202,10 @@ def solve_weighted(
     tol: float = 1e-4,
     solver: SparseSolver | None = None,
     callback: Callable[[int, float], None] | None = None,
-    refine: bool = True,
-    y0: np.ndarray | None = None,
+    scheme: Scheme = "geoprior",
 ) -> SolveResult:
-    """Masked least squares (``k=None``) or bilateral integration with stiffness ``k`` (see module docstring).
+    """Masked least squares (``k=None``) or bilateral integration with stiffness ``k`` and ``scheme`` "geoprior"
+    or "paper" (see module docstring).
 
     Raises :class:`ConvergenceError` if bilateral integration has not met ``tol`` after ``max_iter`` iterations.
     ``callback(iteration, energy)`` is called after every weighted solve.
@@ -161,6 +214,10 @@ def solve_weighted(
         raise ValueError(f"stiffness k must be positive, got {k}")
     if max_iter < 1 or not tol > 0:
         raise ValueError(f"need max_iter >= 1 and tol > 0, got {max_iter} and {tol}")
+    if scheme not in ("geoprior", "paper"):
+        raise ValueError(f"scheme must be 'geoprior' or 'paper', got {scheme!r}")
+    ours = scheme == "geoprior"
+    floor = WEAK_FLOOR if ours else 0.0
     solver = solver or SparseSolver()
     edges = _Edges(graph, gradient)
     laplacian = graph.laplacian()
@@ -169,19 +226,20 @@ def solve_weighted(
     everywhere = np.ones(E, bool)
     cg_steps = 0
 
-    def solve(alpha: np.ndarray, beta: np.ndarray, smooth: np.ndarray | None, y0: np.ndarray) -> np.ndarray:
+    def solve(alpha: np.ndarray, beta: np.ndarray, smooth: np.ndarray | None, y0: np.ndarray,
+              rtol: float | None = None) -> np.ndarray:
         nonlocal cg_steps
         s, rhs = edges.system(alpha, beta, smooth)
         shift = 1e-9 * (float(s.mean()) if E else 1.0) + 1e-300
-        y_new, steps = solver.solve(laplacian.set(s, shift), rhs, y0)
+        y_new, steps = solver.solve(laplacian.set(s, shift), rhs, y0, rtol=rtol)
         cg_steps += steps
         return y_new
 
     backend = solver.resolve(graph.num_pixels)
-    # iteration 1: least squares with edge normals (the "poisson" result, and bilateral integration's start)
+    # iteration 1: least squares with edge normals (k None), or bilateral weights 1/2 (paper) / from the normals
     first = everywhere if k is None else None
-    if y0 is not None and k is not None:
-        alpha, beta = edges.weights(y0, k)
+    if k is not None and ours:
+        alpha, beta = edges.normal_weights(floor)
     y = solve(alpha, beta, first, np.zeros(graph.num_pixels))
     energy = edges.energy(y, alpha, beta, first)
     energies = [energy]
@@ -193,8 +251,12 @@ def solve_weighted(
     tiny = 1e-12 * max(graph.num_pixels, 1)
     iteration, converged = 1, False
     while not converged and iteration < max_iter:
-        alpha, beta = edges.weights(y, k)
-        y = solve(alpha, beta, None, y)
+        new_alpha, new_beta = edges.weights(y, k, floor)
+        if ours:
+            alpha, beta = DAMPING * alpha + (1 - DAMPING) * new_alpha, DAMPING * beta + (1 - DAMPING) * new_beta
+        else:
+            alpha, beta = new_alpha, new_beta
+        y = solve(alpha, beta, None, y, rtol=max(solver.rtol, INNER_RTOL))  # re-weighting: inexact solves
         iteration += 1
         new_energy = edges.energy(y, alpha, beta)
         if not np.isfinite(new_energy):
@@ -214,7 +276,7 @@ def solve_weighted(
         raise ConvergenceError(f"bilateral integration did not converge in {max_iter} iterations (last relative "
                                f"energy change {change:.2e} > tol {tol:g}); raise max_iter or tol")
     smooth = None
-    if refine:
+    if ours:
         smooth = edges.smooth(y)
         y = solve(alpha, beta, smooth, y)
         iteration += 1

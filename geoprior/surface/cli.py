@@ -42,6 +42,8 @@ def add_surface_options(parser: argparse.ArgumentParser, *, method_flag: str = "
                        help="bini: bilateral (keeps discontinuities); poisson: masked least squares; fft: DCT "
                             "(fastest, exact on a full rectangle). Default bini")
     group.add_argument("--k", type=float, default=2.0, help="bilateral stiffness (default 2)")
+    group.add_argument("--scheme", choices=("geoprior", "paper"), default="geoprior",
+                       help="bilateral scheme: geoprior (default, see surface/bini.py) or paper (as published)")
     group.add_argument("--max-iter", type=int, default=150, help="bilateral iteration cap (default 150)")
     group.add_argument("--tol", type=float, default=1e-4, help="bilateral stop: relative energy change (1e-4)")
     group.add_argument("--obj", action="store_true", help="also write mesh.obj")
@@ -88,9 +90,9 @@ def integrate_with_progress(normals: np.ndarray, mask: np.ndarray | None, camera
             bar.set_postfix(energy=f"{energy:.4g}")
 
     try:
-        return integrate(normals, mask, camera, args.surface_method, k=args.k, max_iter=args.max_iter, tol=args.tol,
-                         back_facing=back_facing, callback=step, source=source,  # type: ignore[arg-type]
-                         mask_source=mask_source)
+        return integrate(normals, mask, camera, args.surface_method, k=args.k, scheme=args.scheme,
+                         max_iter=args.max_iter, tol=args.tol, back_facing=back_facing,  # type: ignore[arg-type]
+                         callback=step, source=source, mask_source=mask_source)
     except ConvergenceError as err:
         raise ValueError(f"{source}: {err}") from None
     finally:

@@ -18,7 +18,7 @@ from typing import Literal
 
 import numpy as np
 
-from geoprior.surface.bini import SolveResult, solve_weighted
+from geoprior.surface.bini import Scheme, SolveResult, solve_weighted
 from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera
 from geoprior.surface.grid import PixelGraph
 from geoprior.surface.linear import SparseSolver, import_scipy
@@ -167,7 +167,7 @@ def integrate(
     method: Method = "bini",
     *,
     k: float = 2.0,
-    refine: bool = True,
+    scheme: Scheme = "geoprior",
     max_iter: int = 150,
     tol: float = 1e-4,
     solver: str = "auto",
@@ -180,8 +180,9 @@ def integrate(
     finite non-zero normals) into a :class:`Surface`.
 
     camera: :class:`OrthographicCamera` (default) or :class:`PerspectiveCamera`. method: "bini" (stiffness ``k``;
-    ``refine``: a last symmetric solve on the edges it did not cut, better on smooth objects, see bini.py;
-    stops when the energy's relative change is below ``tol``; :class:`ConvergenceError` after ``max_iter``),
+    ``scheme``: "geoprior" (default: normal-based start, damped weights, edge normals on smooth edges) or
+    "paper" (Cao et al. as written), see geoprior/surface/bini.py; stops when the energy's relative change is
+    below ``tol``; :class:`ConvergenceError` after ``max_iter``),
     "poisson" (masked least squares) or "fft" (DCT on each component's bounding box). solver: sparse backend of
     bini/poisson ("auto", "direct", "amg", "cg"). back_facing: "error" or "clamp" (see :func:`check_normals`).
     callback(iteration, energy): progress of bini. source / mask_source: names used in error messages.
@@ -203,7 +204,7 @@ def integrate(
     else:
         sparse_solver = SparseSolver(solver)  # type: ignore[arg-type]
         result = solve_weighted(graph, field_, k=k if method == "bini" else None, max_iter=max_iter, tol=tol,
-                                solver=sparse_solver, callback=callback, refine=refine)
+                                solver=sparse_solver, callback=callback, scheme=scheme)
     if not np.isfinite(result.y).all():  # never hand out NaN inside the mask
         raise RuntimeError(f"{source}: integration produced NaN/Inf depth ({method})")
     H, W = mask.shape

@@ -1,8 +1,8 @@
 """Sparse symmetric solves ``L y = rhs`` for the integrators (scipy; pyamg, when installed, as preconditioner).
 
 Backends: ``"direct"`` (sparse LU, small problems), ``"amg"`` (conjugate gradients preconditioned by a pyamg
-classical (Ruge-Stuben) hierarchy, which suits these M-matrices; kept across re-weighted solves and rebuilt when
-it stops paying off) and ``"cg"``
+classical (Ruge-Stuben) hierarchy, which suits these M-matrices; kept across re-weighted solves and rebuilt once
+the extra CG iterations it costs exceed the time of building a new one) and ``"cg"``
 (Jacobi-preconditioned conjugate gradients, no extra dependency, slow on large grids). ``"auto"`` picks direct
 up to 6 000 unknowns, then amg if pyamg imports, else cg. Memory of every backend is linear in the unknowns
 except direct (fill-in), which is why it is kept to small problems.
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from typing import Literal
 
 import numpy as np
@@ -74,7 +75,7 @@ class SparseSolver:
         self.backend = backend
         self.rtol, self.maxiter = float(rtol), maxiter
         self._hierarchy = None
-        self._iters_at_build, self._fresh = 0, False
+        self._iters_at_build, self._fresh, self._setup_s = 0, False, 0.0
         self.total_iterations = 0
         self.builds = 0
 
@@ -86,12 +87,14 @@ class SparseSolver:
             return "direct"
         return "amg" if _have_pyamg() else "cg"
 
-    def solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, int]:
-        """(solution [N], iterations: 1 for direct). ``matrix`` [N, N] CSR, may change between calls."""
+    def solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None = None, *, rtol: float | None = None
+              ) -> tuple[np.ndarray, int]:
+        """(solution [N], iterations: 1 for direct). ``matrix`` [N, N] CSR, may change between calls; ``rtol``
+        overrides the iterative backends' tolerance for this solve."""
         with _one_blas_thread():
-            return self._solve(matrix, rhs, x0)
+            return self._solve(matrix, rhs, x0, self.rtol if rtol is None else float(rtol))
 
-    def _solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, int]:
+    def _solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None, rtol: float) -> tuple[np.ndarray, int]:
         _, linalg = import_scipy()
         N = rhs.size
         backend = self.resolve(N)
@@ -113,24 +116,28 @@ class SparseSolver:
         def callback(_: np.ndarray) -> None:
             count[0] += 1
 
-        y, info = linalg.cg(matrix, rhs, x0=x0, rtol=self.rtol, atol=0.0, maxiter=maxiter, M=preconditioner,
+        start = time.perf_counter()
+        y, info = linalg.cg(matrix, rhs, x0=x0, rtol=rtol, atol=0.0, maxiter=maxiter, M=preconditioner,
                             callback=callback)
         self.total_iterations += count[0]
         if info != 0 or not np.isfinite(y).all():
-            raise ConvergenceError(f"conjugate gradients ({backend}) did not reach rtol {self.rtol:g} in {maxiter} "
+            raise ConvergenceError(f"conjugate gradients ({backend}) did not reach rtol {rtol:g} in {maxiter} "
                                    "iterations")
         if backend == "amg":
+            elapsed = time.perf_counter() - start
             if self._fresh:
                 self._iters_at_build, self._fresh = count[0], False
-            elif count[0] > 2 * self._iters_at_build + 10:
-                self._hierarchy = None  # the weights moved far from the hierarchy's: rebuild on the next solve
+            elif (count[0] - self._iters_at_build) * elapsed / max(count[0], 1) > self._setup_s:
+                self._hierarchy = None  # the extra iterations cost more than a new hierarchy: rebuild next solve
         return y, count[0]
 
     def _amg(self, matrix):
         import pyamg
 
         if self._hierarchy is None:
+            start = time.perf_counter()
             self._hierarchy = pyamg.ruge_stuben_solver(matrix, max_coarse=100, coarse_solver="pinv")
+            self._setup_s = time.perf_counter() - start
             self.builds += 1
             self._fresh = True
         return self._hierarchy.aspreconditioner(cycle="V")
