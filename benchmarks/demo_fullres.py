@@ -1,7 +1,8 @@
 """Full-resolution prediction of a small model trained on 64² tiles: a 512×512 object through the scalable mode.
 
 The issue-12 target: a 512×512 object gets 512×512 normals within ~30 s on the 2-core CPU. The model is a
-``demo``-preset GeoUniPS (random weights unless ``--checkpoint``; the cost does not depend on the weights), run by
+``demo``-preset GeoUniPS (the shipped demo weights, or ``--checkpoint``, or ``--random``; the cost does not depend
+on the weights, the error column does), run by
 :class:`geoprior.predict.Predictor` with ``max_res=512, tile_size=64, scalable=True`` (8 × 8 polyphase tiles, each a
 64² network run over the whole field of view), on the analytic blob of ``geoprior demo`` rendered at 512².
 
@@ -13,9 +14,11 @@ from __future__ import annotations
 
 import argparse
 import time
+from importlib.resources import files
 
 import torch
 
+from geoprior.eval.metrics import mean_angular_error
 from geoprior.models import GeoUniPS
 from geoprior.predict import Predictor
 from geoprior.synthetic import render_blob
@@ -27,19 +30,22 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--tile", type=int, default=64)
-    parser.add_argument("--checkpoint", default=None)
+    parser.add_argument("--checkpoint", default=None, help="demo-preset weights (default: the shipped demo model)")
+    parser.add_argument("--random", action="store_true", help="random weights instead")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    model = GeoUniPS.from_pretrained(args.checkpoint, "demo") if args.checkpoint else GeoUniPS.from_preset("demo")
+    checkpoint = args.checkpoint or files("geoprior.weights").joinpath("demo.safetensors")
+    model = GeoUniPS.from_preset("demo") if args.random else GeoUniPS.from_pretrained(checkpoint, "demo")
     scene = render_blob(size=args.size, num_lights=16, seed=0)
     predictor = Predictor(model, max_res=args.size, tile_size=args.tile, scalable=True)
-    print(f"| K | working size | tiles | output | time (s) |\n|---|---|---|---|---|")
+    print(f"| K | working size | tiles | output | time (s) | MAE (deg) |\n|---|---|---|---|---|---|")
     for k in (int(v) for v in args.k.split(",")):
         start = time.perf_counter()
         pred = predictor.predict(list(scene.images), scene.mask, max_images=k)
         elapsed = time.perf_counter() - start
-        print(f"| {k} | {pred.resolution} | {pred.tiles} | {pred.normals.shape[0]}×{pred.normals.shape[1]} | "
-              f"{elapsed:.1f} |")
+        mae = mean_angular_error(pred.normals, scene.normals, scene.mask)
+        print(f"| {k} | {pred.working_size} | {pred.tiles} | {pred.normals.shape[0]}×{pred.normals.shape[1]} | "
+              f"{elapsed:.1f} | {mae:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

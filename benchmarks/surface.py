@@ -5,7 +5,8 @@
 Prints the machine, then one row per surface, size and method: masked pixels, wall time (best of --repeats, after
 one warm-up call that pays the imports; untraced), iterations, solver, peak traced memory (a separate tracemalloc
 run: numpy/scipy allocations, not pyamg's C++ ones) and bytes per masked pixel, and the height error against the
-analytic surface. Surfaces: ``revolution`` (smooth, full rectangle) and ``box`` (plane_with_box, a depth step).
+analytic surface (best offset; best scale for the perspective sphere). Surfaces: ``revolution`` (smooth, full
+rectangle), ``box`` (plane_with_box, a depth step), ``hemisphere`` and ``sphere`` (perspective, f = 600 px).
 Not a test.
 """
 
@@ -22,9 +23,15 @@ import tracemalloc
 import numpy as np
 
 from geoprior.surface import integrate
-from geoprior.surface.analytic import plane_with_box, revolution
+from geoprior.surface.analytic import hemisphere, perspective_sphere, plane_with_box, revolution
 
-SURFACES = {"revolution": revolution, "box": plane_with_box}
+
+def _sphere(size: int):
+    """The perspective test sphere of tests/test_surface.py: f = 600 px, the ball spans 0.52 of the image."""
+    return perspective_sphere(size, focal=600.0, radius=0.8 * size / 96, centre=(0.2, -0.15, 10.0))
+
+
+SURFACES = {"revolution": revolution, "box": plane_with_box, "hemisphere": hemisphere, "sphere": _sphere}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default="fft,poisson,bini")
     parser.add_argument("--k", type=float, default=2.0)
     parser.add_argument("--solver", default="auto")
+    parser.add_argument("--scheme", default="geoprior", choices=("geoprior", "paper"), help="bilateral scheme")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--surfaces", default="revolution", help="comma list of: " + ", ".join(SURFACES))
     args = parser.parse_args(argv)
@@ -50,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
             truth = SURFACES[name](size)
             for method in args.methods.split(","):
                 def run():
-                    return integrate(truth.normals, truth.mask, truth.camera, method, k=args.k, solver=args.solver)
+                    return integrate(truth.normals, truth.mask, truth.camera, method, k=args.k, solver=args.solver,
+                                     scheme=args.scheme)
 
                 if method not in warmed:  # imports and first-call costs, once per method
                     integrate(truth.normals[:32, :32], truth.mask[:32, :32], truth.camera, method, k=args.k)
@@ -64,10 +73,12 @@ def main(argv: list[str] | None = None) -> int:
                 run()
                 peak = tracemalloc.get_traced_memory()[1]
                 tracemalloc.stop()
-                e = surface.depth[truth.mask] - truth.depth[truth.mask]
-                rmse = float(np.sqrt(np.mean((e - e.mean()) ** 2)) / truth.depth_range * 100)
+                d, t = surface.depth[truth.mask].astype(np.float64), truth.depth[truth.mask]
+                e = (d @ t) / (d @ d) * d - t if truth.camera.kind == "perspective" else d - t - np.mean(d - t)
+                rmse = float(np.sqrt(np.mean(e**2)) / truth.depth_range * 100)
                 pixels = int(truth.mask.sum())
-                print(f"| {name} | {size}² | {method} | {pixels} | {best:.3f} | {surface.iterations} | "
+                label = f"{method} ({args.scheme})" if method == "bini" else method
+                print(f"| {name} | {size}² | {label} | {pixels} | {best:.3f} | {surface.iterations} | "
                       f"{surface.solver or '-'} | {peak / 2**20:.0f} | {peak / pixels:.0f} | {rmse:.3f} |", flush=True)
     return 0
 

@@ -73,7 +73,7 @@ eval() {  # Table 4 in miniature -> $RUNS/table4.md (and .json)
   nice -n 19 $PY -m geoprior.train.ablation --test "$RUNS/data/test_persp" --test "$RUNS/data/test_ortho" \
     --run "light only=$RUNS/light_only" --run "dual, random frozen prior=$RUNS/dual_random" \
     --run "dual, pretrained frozen prior=$RUNS/dual_prior" \
-    --run "shipped demo model today (micro)=$REPO/geoprior/weights/demo.safetensors" --k 1,2,4,8,16 \
+    --run "shipped demo model today=$REPO/geoprior/weights/demo.safetensors" --k 1,2,4,8,16 \
     --threads "$THREADS" --out "$RUNS/table4"
 }
 

@@ -219,7 +219,7 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
     """What a result depends on, stored in result.json: a rerun reuses a result only if they are the same."""
     return {"seed": args.seed, "max_images": args.max_images, "protocol": args.protocol,
             "max_res": predictor.max_res, "tile_size": predictor.tile_size, "dtype": args.dtype,
-            "scalable": args.scalable, "pixel_samples": args.pixel_samples, "formats": sorted(args.format),
+            "scalable": predictor.scalable, "pixel_samples": args.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args), **source}
 
 
@@ -303,7 +303,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "roi": list(prediction.roi) if prediction else None,
             "working_size": prediction.working_size if prediction else None,
             "tiles": prediction.tiles if prediction else None,
-            "scalable": args.scalable,
+            "scalable": predictor.scalable,
             "pixel_samples": args.pixel_samples,
             **source,
             "settings": settings,
@@ -419,8 +419,8 @@ def _eval_settings(args: argparse.Namespace, predictor: Predictor | None, source
     settings: dict[str, Any] = {"method": args.method, "k": args.k, "seeds": args.seed, "protocol": args.protocol}
     if predictor is not None:
         settings.update(max_res=predictor.max_res, tile_size=predictor.tile_size, dtype=args.dtype,
-                        precision=predictor.precision.name, scalable=args.scalable, pixel_samples=args.pixel_samples,
-                        **source)
+                        precision=predictor.precision.name, scalable=predictor.scalable,
+                        pixel_samples=args.pixel_samples, **source)
     if args.method in _PRIOR_METHODS:
         settings.update({key: getattr(args, key) for key in ("vggt", "vggt_config", "moge", "moge_sizes", "focal",
                                                              "prior_resolution")})
@@ -621,7 +621,8 @@ def _model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None
     group.add_argument("--tile-size", type=_positive_int, default=None,
                        help="working-size step and scalable tile (default: official 512, or the checkpoint's own)")
     group.add_argument("--pixel-samples", type=_positive_int, default=10000, help="decoder chunk size (10000)")
-    group.add_argument("--scalable", action="store_true", help="polyphase tiles: network memory independent of size")
+    group.add_argument("--scalable", action=argparse.BooleanOptionalAction, default=None,
+                       help="polyphase tiles: network memory independent of size (default: the model's sidecar)")
     group.add_argument("--protocol", choices=("auto", "mask", "gt_valid"), default="auto",
                        help="MAE pixels: mask.png ('mask'), non-zero GT ('gt_valid'); auto: mask if present")
     if multi_seed:

@@ -327,7 +327,7 @@ class Predictor:
         dtype: torch.dtype | None = None,
         max_res: int | None = None,
         tile_size: int | None = None,
-        scalable: bool = False,
+        scalable: bool | None = None,
         pixel_samples: int = 10000,
         margin: int = 8,
         rectangular: Rectangular = "auto",
@@ -363,7 +363,8 @@ class Predictor:
                 param = next(iter(model.parameters()))
             self.device, self.dtype = param.device, param.dtype
         self.precision = policy
-        self.max_res, self.tile_size, self.scalable = max_res, tile_size, bool(scalable or defaults.scalable)
+        self.max_res, self.tile_size, self.scalable = (
+            max_res, tile_size, bool(defaults.scalable if scalable is None else scalable))
         self.pixel_samples, self.margin, self.rectangular = int(pixel_samples), int(margin), rectangular
         self.reset_images()
 

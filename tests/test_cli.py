@@ -102,11 +102,12 @@ def test_parser_has_the_commands_and_the_shipped_demo_model_loads() -> None:
     ckpt = default_checkpoint()
     assert ckpt is not None and ckpt.name == "demo.safetensors" and ckpt.stat().st_size < 20 * 2**20
     model, source = load_model(None)
-    assert source["preset"] == "micro" and source["checkpoint"] == str(ckpt) and not source["random_weights"]
-    # the library gives the same model and settings: preset inferred, sidecar read (not "paper", not 512 / 512)
+    assert source["preset"] == "demo" and source["checkpoint"] == str(ckpt) and not source["random_weights"]
+    # the library gives the same model and settings: preset inferred, sidecar read (64² tiles, full-res scalable)
     library = GeoUniPS.from_pretrained(ckpt)
-    assert library.preset == "micro" and (library.inference_defaults.max_res, library.inference_defaults.tile_size) \
-        == (model.inference_defaults.max_res, model.inference_defaults.tile_size) == (64, 64)
+    assert library.preset == "demo" and (library.inference_defaults.max_res, library.inference_defaults.tile_size) \
+        == (model.inference_defaults.max_res, model.inference_defaults.tile_size) == (512, 64)
+    assert library.inference_defaults.scalable and model.inference_defaults.scalable
     assert all(torch.equal(a, b) for a, b in zip(library.state_dict().values(), model.state_dict().values()))
 
 

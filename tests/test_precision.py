@@ -26,10 +26,10 @@ def test_named_policies_and_errors():
 
 @pytest.fixture(scope="module")
 def demo():
-    """The shipped micro demo model (trained weights) and a rendered blob: K = 3, 48²."""
+    """The shipped demo model (trained weights) and a rendered blob: K = 3, 48²."""
     if not DEMO_WEIGHTS.is_file():
         pytest.skip(f"demo weights {DEMO_WEIGHTS} are absent")
-    model = GeoUniPS.from_pretrained(DEMO_WEIGHTS, config="micro")
+    model = GeoUniPS.from_pretrained(DEMO_WEIGHTS, config="auto")
     scene = render_blob(48, 3, seed=1)
     images = torch.from_numpy(scene.images).permute(0, 3, 1, 2)[None]
     mask = torch.from_numpy(scene.mask).float()[None, None]

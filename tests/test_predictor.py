@@ -352,8 +352,9 @@ def test_predictor_defaults_come_from_the_model() -> None:
     from geoprior.cli import default_checkpoint
 
     model = GeoUniPS.from_pretrained(default_checkpoint())  # config="auto" + sidecar, as the CLI
-    assert model.preset == "micro"
+    assert model.preset == "demo"
     predictor = Predictor(model)
-    assert (predictor.max_res, predictor.tile_size) == (64, 64)  # the shipped sidecar's, not 512 / 512
+    assert (predictor.max_res, predictor.tile_size, predictor.scalable) == (512, 64, True)  # the shipped sidecar's
+    assert not Predictor(model, scalable=False).scalable
     assert (Predictor(PixelNet()).max_res, Predictor(PixelNet()).tile_size) == (512, 512)
     assert Predictor(model, max_res=128).max_res == 128

@@ -229,3 +229,19 @@ def test_geometry_task_trains_under_ddp(data_root: Path, tmp_path: Path) -> None
     assert any(not torch.equal(fresh[k], params[0][k]) for k in fresh)
     assert (tmp_path / "ddp" / "backbone.safetensors").is_file()  # rank 0 exported the backbone
     assert len((tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()) == 2
+
+
+def test_ablation_scores_a_soft_mask_only_where_the_gt_exists() -> None:
+    from geoprior.io.datasets import PSObject
+    from geoprior.train.ablation import _object_with_gt_mask
+
+    gt = np.zeros((8, 8, 3), np.float32)
+    gt[2:6, 2:6, 2] = 1.0  # the object: GT normals on a 4 x 4 square
+    halo = np.zeros((8, 8), bool)
+    halo[1:7, 1:7] = True  # a blurred mask file reaches one pixel further, onto the background
+    obj = PSObject("scene", np.ones((2, 8, 8, 3), np.float32), mask=halo, normal_gt=gt)
+    tight = _object_with_gt_mask(obj)
+    assert tight.mask.sum() == 16 and (tight.mask == (gt[..., 2] > 0)).all() and obj.mask.sum() == 36
+    assert _object_with_gt_mask(PSObject("no mask", obj.images, normal_gt=gt)).mask.sum() == 16
+    with pytest.raises(ValueError, match="needs GT normals"):
+        _object_with_gt_mask(PSObject("no gt", obj.images, mask=halo))

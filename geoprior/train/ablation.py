@@ -5,7 +5,9 @@
 test folder) and ``PREFIX.json``. A run is read from ``RUN_DIR/model.safetensors`` when it has finished, else from
 ``RUN_DIR/checkpoints/last.pt`` (its row then says at which step), so a table can be made while runs continue.
 Each scene uses the same seeded subset of K images for every run; prediction at the run's training size
-(``image_size``) as one tile.
+(``image_size``) as one tile. A scene's mask is its mask file *and* its valid GT normals, for the model's input
+and for the error alike, as in training: rendered scenes may have soft (blurred) mask files whose halo lies on
+the background, where no GT normal exists (scored as is, those pixels were about half the error).
 """
 from __future__ import annotations
 
@@ -22,7 +24,9 @@ import torch
 from torch import nn
 
 from geoprior.checkpoint import read_state_dict
-from geoprior.eval.runner import evaluate_dataset, find_objects, k_label
+from geoprior.eval.metrics import gt_valid_mask
+from geoprior.eval.runner import evaluate_object, find_objects, k_label
+from geoprior.io.datasets import PSObject, read_object
 
 from .loop import CHECKPOINT_FORMAT, TrainConfig, _load_model_state, load_init
 from .tasks import get_task
@@ -73,13 +77,21 @@ def _load_shipped(path: Path) -> tuple[nn.Module, TrainConfig, str]:
     return model, TrainConfig(data=(str(path),), preset=meta["preset"], image_size=size), f"shipped {path.name}"
 
 
+def _object_with_gt_mask(obj: PSObject) -> PSObject:
+    """The scene with mask = mask file AND valid GT normals (the training loader's mask)."""
+    if obj.normal_gt is None:
+        raise ValueError(f"{obj.name}: a held-out scene needs GT normals")
+    valid = gt_valid_mask(obj.normal_gt)
+    return dataclasses.replace(obj, mask=valid if obj.mask is None else obj.mask & valid)
+
+
 def evaluate_runs(tests: Sequence[str | Path], runs: Sequence[tuple[str, str | Path]], ks: Sequence[int], *,
                   seed: int = 0) -> dict[str, Any]:
     """{"ks", "tests", "runs": {label: {"note", "by_test": {test: {"K=k": MAE}}, "mean": {"K=k": MAE}}}}; the
     mean is over all scenes of all test folders (K above a scene's image count uses all its images)."""
     from geoprior.predict import Predictor
 
-    objects = {str(t): find_objects(t) for t in tests}
+    objects = {str(t): [_object_with_gt_mask(read_object(f)) for f in find_objects(t)] for t in tests}
     out: dict[str, Any] = {"ks": list(ks), "tests": {t: len(o) for t, o in objects.items()}, "runs": {}}
     for label, run_dir in runs:
         try:
@@ -91,8 +103,9 @@ def evaluate_runs(tests: Sequence[str | Path], runs: Sequence[tuple[str, str | P
         predictor = Predictor(model, max_res=size, tile_size=size)
         by_test: dict[str, dict[str, float]] = {}
         pooled: dict[str, list[float]] = {}
-        for test, folders in objects.items():
-            records = evaluate_dataset(folders, "geounips", predictor=predictor, ks=list(ks), seeds=(seed,))
+        for test, scenes in objects.items():
+            records = [evaluate_object(obj, "geounips", predictor=predictor, k=k, seed=seed)
+                       for obj in scenes for k in ks]
             failed = [r for r in records if not r.ok]
             if failed:
                 raise RuntimeError(f"{label}: {failed[0].name}: {failed[0].error}")
