@@ -261,7 +261,8 @@ def solve_weighted(
         new_energy = edges.energy(y, alpha, beta)
         if not np.isfinite(new_energy):
             raise ConvergenceError(f"bilateral integration diverged (energy {new_energy}) at iteration {iteration}")
-        if iteration >= 3:  # compare bilateral energies only (iteration 1 minimised another one)
+        if iteration >= 3:  # from the second re-weighting on: iteration 1's weights (1/2, or the normals') are not
+            # the depth rule's
             change = abs(energy - new_energy) / max(energy, tiny)
             if iteration >= 4:
                 change = min(change, abs(energies[-2] - new_energy) / max(energies[-2], tiny))
@@ -284,6 +285,8 @@ def solve_weighted(
         energies.append(energy)
         if callback is not None:
             callback(iteration, energy)
-    cut = edges.cuts(y, alpha, beta) if smooth is None else edges.cuts(y, alpha, beta) & ~smooth
+    cut = edges.cuts(y, alpha, beta)
+    if smooth is not None:
+        cut &= ~smooth  # smooth edges are never cut
     _logger.info("bilateral integration: %d iterations, energy %.4g, %d CG steps", iteration, energy, cg_steps)
     return SolveResult(y, iteration, energy, energies, True, cut, cg_steps, backend)
