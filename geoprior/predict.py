@@ -19,6 +19,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -286,6 +287,17 @@ def _eval_mode(model: nn.Module) -> Iterator[None]:
             module.training = training
 
 
+@contextlib.contextmanager
+def _one_intra_op_thread() -> Iterator[None]:
+    """``torch.set_num_threads(1)`` (process-wide) for the duration, then the previous count."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _weights_key(model: nn.Module) -> tuple:
     """Changes whenever a parameter or buffer is replaced, moved, cast or modified in place (``_version``
     counts in-place writes: optimiser steps, ``load_state_dict``), so a cached context can be checked."""
@@ -309,6 +321,10 @@ class Predictor:
 
     Memory knobs: ``pixel_samples`` (decoder chunk, cost grows with its square), ``tile_size`` (polyphase tile of
     the scalable mode, and the step of the working-size rule), ``max_res`` (cap of the working size h).
+    ``tile_workers``: tiles of the scalable mode run at once, each on one intra-op thread (None: on a CPU, as many
+    as torch has threads; elsewhere 1). The per-pixel stages are dominated by small kernels that do not profit
+    from intra-op threads, so on a CPU this is the faster way to use the cores; the result is the same tile by
+    tile. While tiles run in parallel, ``torch.set_num_threads(1)`` is in force process-wide (restored after).
     ``max_res`` / ``tile_size`` left None take the model's ``inference_defaults`` (set from a checkpoint's sidecar
     by ``GeoUniPS.from_pretrained``; the official 512 / 512 otherwise), as ``geoprior predict`` does.
 
@@ -332,11 +348,14 @@ class Predictor:
         margin: int = 8,
         rectangular: Rectangular = "auto",
         precision: PrecisionLike = "auto",
+        tile_workers: int | None = None,
     ) -> None:
         if pixel_samples < 1:
             raise ValueError(f"pixel_samples must be >= 1, got {pixel_samples}")
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
+        if tile_workers is not None and tile_workers < 1:
+            raise ValueError(f"tile_workers must be >= 1 (or None), got {tile_workers}")
         defaults = getattr(model, "inference_defaults", None) or InferenceDefaults()
         max_res = int(defaults.max_res if max_res is None else max_res)
         tile_size = int(defaults.tile_size if tile_size is None else tile_size)
@@ -366,6 +385,7 @@ class Predictor:
         self.max_res, self.tile_size, self.scalable = (
             max_res, tile_size, bool(defaults.scalable if scalable is None else scalable))
         self.pixel_samples, self.margin, self.rectangular = int(pixel_samples), int(margin), rectangular
+        self.tile_workers = tile_workers
         self.reset_images()
 
     # ------------------------------------------------------------------------------------------ state
@@ -380,6 +400,14 @@ class Predictor:
     @property
     def is_image_set(self) -> bool:
         return self.prepared is not None
+
+    def _workers_for(self, num_tiles: int) -> int:
+        """Tiles to run at once (see ``tile_workers``)."""
+        if num_tiles < 2:
+            return 1
+        if self.tile_workers is not None:
+            return min(self.tile_workers, num_tiles)
+        return min(torch.get_num_threads(), num_tiles) if self.device.type == "cpu" else 1
 
     def _num_tiles_per_side(self, size: int) -> int:
         return size // self.tile_size if self.scalable and size % self.tile_size == 0 else 1
@@ -451,25 +479,37 @@ class Predictor:
         B, _, _, h, w = images.shape
         m = self._num_tiles_per_side(h) if h == w else 1
         out = torch.zeros(B, 3, h, w, dtype=torch.float32, device=self.device)
-        self._last_tiles = 0
-        with torch.inference_mode(), _eval_mode(self.model):
-            for t in range(m * m):
-                ky, kx = divmod(t, m)
-                tile_host = host_mask[:, ky::m, kx::m]
-                if not tile_host.any():
-                    continue
+        jobs = []  # (ky, kx, pixel chunks, cached GLC); the decoder's random split is drawn here, in tile order
+        for t in range(m * m):
+            ky, kx = divmod(t, m)
+            tile_host = host_mask[:, ky::m, kx::m]
+            if tile_host.any():
+                chunks = [split_into_chunks(torch.from_numpy(np.flatnonzero(tb)), samples, gen) for tb in tile_host]
+                jobs.append((ky, kx, chunks, context[t] if context is not None else None))
+
+        def run(job: tuple) -> None:
+            ky, kx, chunks, glc = job
+            with torch.inference_mode():  # thread-local: entered in each worker
                 tile_mask = mask[..., ky::m, kx::m]
                 tile_images = images[..., ky::m, kx::m]
-                # The decoder's own random split, drawn here from the host mask (same draws, same order).
-                chunks = [split_into_chunks(torch.from_numpy(np.flatnonzero(tb)), samples, gen) for tb in tile_host]
-                glc = context[t] if context is not None and context[t] is not None else None
                 if glc is None:
                     glc = self.model.encode(tile_images, tile_mask, precision=self.precision)
+                # the chunks replace the decoder's random split: no generator is shared between workers
                 normals = self.model.decode(glc, tile_images, tile_mask, decoder_resolution=tile_images.shape[-1],
-                                            pixel_samples=samples, generator=gen, chunks=chunks,
+                                            pixel_samples=samples, generator=None, chunks=chunks,
                                             precision=self.precision)
                 out[..., ky::m, kx::m] = normals.float() * (tile_mask > 0)
-                self._last_tiles += 1
+
+        workers = self._workers_for(len(jobs))
+        with _eval_mode(self.model):
+            if workers > 1:
+                with _one_intra_op_thread(), ThreadPoolExecutor(workers, thread_name_prefix="geoprior-tile") as pool:
+                    for _ in pool.map(run, jobs):
+                        pass
+            else:
+                for job in jobs:
+                    run(job)
+        self._last_tiles = len(jobs)
         return out
 
     def predict(self, images: np.ndarray | Sequence[np.ndarray] | None = None, mask: np.ndarray | None = None, *,

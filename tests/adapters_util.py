@@ -5,7 +5,6 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-import pytest
 import torch
 from fixtures_util import shared_file_missing
 from torch import Tensor, nn

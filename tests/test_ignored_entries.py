@@ -36,6 +36,8 @@ def test_entries_left_out_are_named_with_the_reason(tmp_path: Path, caplog: pyte
 
 def test_a_clean_object_folder_reads_without_a_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     obj = write_sphere_object(tmp_path / "obj.data", num_images=3, size=(16, 16))
+    np.save(obj / "depth.npy", np.zeros((16, 16), np.float32))  # what geoprior render writes beside the images
+    (obj / "scene.json").write_text("{}")
     with caplog.at_level(logging.WARNING):
         assert read_object(obj).num_images == 3
     assert _warnings(caplog) == []

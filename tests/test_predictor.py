@@ -219,6 +219,30 @@ def test_scalable_tiles_are_polyphase_and_exact() -> None:
     np.testing.assert_array_equal(b.mask, a.mask)
 
 
+def test_parallel_tiles_give_the_sequential_result_and_restore_the_thread_count(micro: GeoUniPS) -> None:
+    rng = np.random.default_rng(5)
+    images = random_stack(rng, 3, 96, 96, np.float32)
+    mask = np.zeros((96, 96), bool)
+    mask[10:90, 14:80] = True
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # the sequential reference on one thread, as each worker runs
+        sequential = Predictor(micro, tile_size=32, max_res=96, scalable=True, tile_workers=1).predict(images, mask)
+    finally:
+        torch.set_num_threads(threads)
+    parallel_predictor = Predictor(micro, tile_size=32, max_res=96, scalable=True, tile_workers=3)
+    assert parallel_predictor._workers_for(9) == 3 and parallel_predictor._workers_for(1) == 1
+    parallel = parallel_predictor.predict(images, mask)
+    assert torch.get_num_threads() == threads
+    assert parallel.tiles == sequential.tiles == 9
+    np.testing.assert_array_equal(parallel.normals, sequential.normals)
+    auto = Predictor(micro, tile_size=32, max_res=96, scalable=True)
+    assert auto._workers_for(9) == min(threads, 9)
+    np.testing.assert_allclose(auto.predict(images, mask).normals, sequential.normals, atol=1e-5)
+    with pytest.raises(ValueError, match="tile_workers"):
+        Predictor(micro, tile_workers=0)
+
+
 def test_alpha_channel_is_the_mask_and_dtypes() -> None:
     rng = np.random.default_rng(3)
     rgb = random_stack(rng, 2, 50, 50)

@@ -111,6 +111,31 @@ def test_backbone_loads_frozen_into_a_dual_model_and_stays_fixed(data_root: Path
     assert any(p.requires_grad for p in model.geometry.projector.parameters())
 
 
+def test_init_projector_starts_the_projector_from_the_pretrained_one(pretrained, tmp_path: Path) -> None:
+    from geoprior.checkpoint import CheckpointError, save_safetensors
+    from geoprior.models import get_config
+    from geoprior.train import load_init
+
+    backbone = pretrained.run_dir / "backbone.safetensors"
+    file = read_state_dict(backbone)
+    prefix = "geometry_task.projector."
+    default, with_projector = GeoUniPS(get_config("micro")), GeoUniPS(get_config("micro"))
+    load_init(default, backbone)
+    load_init(with_projector, backbone, projector=True)
+    for k, v in with_projector.geometry.projector.state_dict().items():
+        torch.testing.assert_close(v, file[prefix + k], rtol=0, atol=0)
+    assert any(not torch.equal(v, file[prefix + k]) for k, v in default.geometry.projector.state_dict().items())
+    assert any(p.requires_grad for p in with_projector.geometry.projector.parameters())
+    bare = tmp_path / "vggt_only.safetensors"  # a backbone file without the task's projector
+    save_safetensors({k: v for k, v in file.items() if not k.startswith("geometry_task.")}, bare)
+    with pytest.raises(CheckpointError, match="no 'geometry_task.projector"):
+        load_init(GeoUniPS(get_config("micro")), bare, projector=True)
+    whole = tmp_path / "whole.safetensors"
+    save_safetensors(dict(default.state_dict()), whole)
+    with pytest.raises(CheckpointError, match="init_projector needs"):
+        load_init(GeoUniPS(get_config("micro")), whole, projector=True)
+
+
 def test_cli_passes_the_task(tmp_path: Path) -> None:
     import argparse
 
@@ -119,6 +144,9 @@ def test_cli_passes_the_task(tmp_path: Path) -> None:
     args = parser.parse_args(["train", "--task", "geometry", "--data", "d", "--out", str(tmp_path)])
     assert config_from_args(args).task == "geometry"
     assert config_from_args(parser.parse_args(["train", "--data", "d", "--out", "o"])).task == "ps"
+    assert not config_from_args(parser.parse_args(["train", "--data", "d", "--out", "o"])).init_projector
+    assert config_from_args(parser.parse_args(["train", "--data", "d", "--out", "o", "--init", "b.safetensors",
+                                               "--init-projector"])).init_projector
 
 
 def test_ablation_table_reads_finished_and_unfinished_runs(data_root: Path, pretrained, tmp_path: Path) -> None:

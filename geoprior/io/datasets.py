@@ -61,7 +61,8 @@ _RESERVED_NAMES = frozenset(
 
 # Files next to the images that some reader takes (or that are harmless): never reported as ignored.
 _COMPANION_NAMES = frozenset(
-    ("light_directions.txt", "light_intensities.txt", "filenames.txt", "led_params.txt", "normal_gt.mat")
+    ("light_directions.txt", "light_intensities.txt", "filenames.txt", "led_params.txt", "normal_gt.mat",
+     "depth.npy", "scene.json")  # the last two: what ``geoprior render`` writes beside the images
 )
 _MAX_LISTED = 8
 

@@ -56,7 +56,7 @@ def load_run(run_dir: str | Path) -> tuple[nn.Module, TrainConfig, str]:
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"{run_dir}: neither model.safetensors nor checkpoints/last.pt")
         if cfg.init:
-            load_init(model, cfg.init)  # type: ignore[arg-type]
+            load_init(model, cfg.init, projector=cfg.init_projector)  # type: ignore[arg-type]
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         if ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{ckpt_path}: not a geoprior training checkpoint")

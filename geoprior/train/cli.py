@@ -59,6 +59,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     m.add_argument("--preset", default="paper", help="model preset (paper, tiny, micro, ...)")
     m.add_argument("--init", default=None, metavar="PATH",
                    help="start from weights: official ckpt.pytmodel, .safetensors, VGGT-1B model.pt")
+    m.add_argument("--init-projector", action="store_true",
+                   help="with --init RUN/backbone.safetensors of the geometry task: also start the geometry "
+                        "projector from its pretrained one (it stays trainable)")
     m.add_argument("--freeze", action="append", default=[], metavar="MODULE",
                    help="also freeze a submodule: encoder, geometry, light, light.projector, decoder, ... "
                         "(repeat or comma-separate; the VGGT backbone is always frozen)")
@@ -113,7 +116,7 @@ def config_from_args(args: argparse.Namespace):
         weight_decay=args.weight_decay, lr_decay=args.lr_decay, decay_every_epochs=args.decay_every,
         warmup_epochs=args.warmup_epochs, epochs=args.epochs, steps=args.steps, seed=args.seed,
         augment=args.augment, colour_swap=args.colour_swap, normalisation=args.normalisation,
-        dropout=args.dropout, init=args.init, freeze=freeze, resume=args.resume, ckpt_every=args.ckpt_every,
+        dropout=args.dropout, init=args.init, init_projector=args.init_projector, freeze=freeze, resume=args.resume, ckpt_every=args.ckpt_every,
         log_every=args.log_every, val_every=args.val_every, save_frozen=args.save_frozen, workers=args.workers,
         device=args.device, precision=args.precision, grad_clip=args.grad_clip, deterministic=args.deterministic,
         num_threads=args.threads, progress=args.progress,

@@ -88,7 +88,9 @@ class TrainConfig:
     ``image_size``: square side S the scenes are resized to (None: keep each scene's own size). ``freeze``:
     extra submodules to freeze ("encoder", "geometry", "light", "light.projector", "decoder", ...).
     ``init``: weights to start from (official ``ckpt.pytmodel``, our ``.safetensors``, VGGT-1B ``model.pt`` for
-    the geometry backbone, or a full checkpoint of ours). ``val_every``: None validates at each epoch end, 0 never.
+    the geometry backbone, or a full checkpoint of ours). ``init_projector``: with an ``init`` written by the
+    geometry task (``backbone.safetensors``), also start the geometry branch's projector from the task's
+    pretrained projector (it stays trainable); by default only the backbone is taken. ``val_every``: None validates at each epoch end, 0 never.
     ``task``: a registered :class:`~geoprior.train.tasks.Task` ("ps": photometric stereo; "geometry": depth and
     normals, :mod:`geoprior.train.geometry`).
     ``num_threads`` and ``deterministic`` change process-wide torch settings (``torch.set_num_threads``,
@@ -122,6 +124,7 @@ class TrainConfig:
     normalisation: Literal["max", "mean", "random"] = "random"
     dropout: float | None = None
     init: str | None = None
+    init_projector: bool = False
     freeze: tuple[str, ...] = ()
     resume: bool = False
     ckpt_every: int = 1000
@@ -207,11 +210,12 @@ def _load_model_state(model: nn.Module, state: Mapping[str, Tensor], *, source: 
                               f"{len(result.unexpected_keys)} unexpected (e.g. {result.unexpected_keys[:3]}) keys")
 
 
-def load_init(model: GeoUniPS, path: str | Path) -> None:
+def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> None:
     """Initialise ``model`` from a weight file, strictly.
 
     Official ``ckpt.pytmodel`` or our ``.safetensors`` (whole model), a VGGT-1B ``model.pt`` (geometry backbone
-    only), or a training checkpoint of ours that holds every tensor (``save_frozen``).
+    only), or a training checkpoint of ours that holds every tensor (``save_frozen``). ``projector``: the file is
+    a geometry-task ``backbone.safetensors``; also load its pretrained projector into ``model.geometry.projector``.
     """
     path = Path(path)
     if not path.is_file():
@@ -232,9 +236,27 @@ def load_init(model: GeoUniPS, path: str | Path) -> None:
             raise CheckpointError(f"{path}: VGGT weights, but preset has no geometry branch")
         load_strict(model.geometry.backbone, filter_vggt_1b(state), source=str(path))
         _logger.info("geometry backbone initialised from VGGT weights %s", path)
+        if projector:
+            _init_projector(model, state, path)
         return
+    if projector:
+        raise CheckpointError(f"{path}: init_projector needs a geometry-task backbone.safetensors "
+                              "(geoprior train --task geometry), not a whole model")
     load_strict(model, filter_geounips_official(state), source=str(path))
     _logger.info("initialised from %s", path)
+
+
+def _init_projector(model: GeoUniPS, state: Mapping[str, Tensor], path: Path) -> None:
+    """The geometry task's pretrained projector (``geometry_task.projector.*``) into the geometry branch."""
+    from .geometry import TASK_PREFIX
+
+    prefix = f"{TASK_PREFIX}projector."
+    projector_state = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+    if not projector_state:
+        raise CheckpointError(f"{path}: no '{prefix}*' tensors (VGGT's own weights have no projector for us); "
+                              "drop init_projector or use a backbone.safetensors of geoprior train --task geometry")
+    load_strict(model.geometry.projector, projector_state, source=f"{path} ({prefix}*)")
+    _logger.info("geometry projector initialised from %s", path)
 
 
 def _init_from_moge(model: GeoUniPS, state: Mapping[str, Tensor], path: Path) -> None:
@@ -434,7 +456,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
 
 
 # Settings a resume must keep: the weights that are not checkpointed come from them (preset, init, freeze, seed).
-_RESUME_FIXED = ("task", "preset", "init", "freeze", "seed", "dropout", "save_frozen")
+_RESUME_FIXED = ("task", "preset", "init", "init_projector", "freeze", "seed", "dropout", "save_frozen")
 # Settings that change the data stream: a resume with other values runs, but not on the same curve.
 # (batch_size is checked with the number of processes: the global batch must not change, see _load_training_checkpoint.)
 _RESUME_DATA = ("data", "layout", "val_data", "val_fraction", "image_size", "num_images",
@@ -586,7 +608,7 @@ def _build_run(cfg: TrainConfig, proc: _Process) -> _Run:
     _seed_all(cfg.seed)
     model = task.build_model(cfg)
     if cfg.init:
-        load_init(model, cfg.init)
+        load_init(model, cfg.init, projector=cfg.init_projector)
     frozen = apply_freeze(model, cfg.freeze)
     model.to(proc.device)
     train_set, val_set = task.datasets(cfg)

@@ -1,10 +1,9 @@
 """VGGT's own depth: aggregator + ``depth_head`` + ``camera_head`` of one VGGT ``model.pt``, and normals from it."""
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 from torch import Tensor, nn
 
 from ...branches import Aggregator
