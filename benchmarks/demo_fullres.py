@@ -5,8 +5,10 @@ The issue-12 target: a 512×512 object gets 512×512 normals within ~30 s on the
 on the weights, the error column does), run by
 :class:`geoprior.predict.Predictor` with ``max_res=512, tile_size=64, scalable=True`` (8 × 8 polyphase tiles, each a
 64² network run over the whole field of view), on the analytic blob of ``geoprior demo`` rendered at 512².
+Each K is timed with the tiles run one after another (``tile_workers=1``, torch on ``--threads``) and in parallel
+(``tile_workers`` = ``--threads``, one intra-op thread each: the Predictor's default on a CPU).
 
-    python benchmarks/demo_fullres.py [--k 1,16] [--threads 1] [--checkpoint PATH]
+    python benchmarks/demo_fullres.py [--k 1,16] [--threads 2] [--checkpoint PATH]
 
 Not a test: pytest never collects this folder.
 """
@@ -37,15 +39,16 @@ def main() -> None:
     checkpoint = args.checkpoint or files("geoprior.weights").joinpath("demo.safetensors")
     model = GeoUniPS.from_preset("demo") if args.random else GeoUniPS.from_pretrained(checkpoint, "demo")
     scene = render_blob(size=args.size, num_lights=16, seed=0)
-    predictor = Predictor(model, max_res=args.size, tile_size=args.tile, scalable=True)
-    print(f"| K | working size | tiles | output | time (s) | MAE (deg) |\n|---|---|---|---|---|---|")
+    print("| K | working size | tiles | output | tile workers | time (s) | MAE (deg) |\n|---|---|---|---|---|---|---|")
     for k in (int(v) for v in args.k.split(",")):
-        start = time.perf_counter()
-        pred = predictor.predict(list(scene.images), scene.mask, max_images=k)
-        elapsed = time.perf_counter() - start
-        mae = mean_angular_error(pred.normals, scene.normals, scene.mask)
-        print(f"| {k} | {pred.working_size} | {pred.tiles} | {pred.normals.shape[0]}×{pred.normals.shape[1]} | "
-              f"{elapsed:.1f} | {mae:.2f} |", flush=True)
+        for workers in dict.fromkeys((1, args.threads)):
+            predictor = Predictor(model, max_res=args.size, tile_size=args.tile, scalable=True, tile_workers=workers)
+            start = time.perf_counter()
+            pred = predictor.predict(list(scene.images), scene.mask, max_images=k)
+            elapsed = time.perf_counter() - start
+            mae = mean_angular_error(pred.normals, scene.normals, scene.mask)
+            print(f"| {k} | {pred.working_size} | {pred.tiles} | {pred.normals.shape[0]}×{pred.normals.shape[1]} | "
+                  f"{workers} | {elapsed:.1f} | {mae:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

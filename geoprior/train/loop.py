@@ -466,7 +466,11 @@ _RESUME_DATA = ("data", "layout", "val_data", "val_fraction", "image_size", "num
 
 def _check_resume_config(saved: Mapping[str, Any], cfg: TrainConfig, path: Path) -> None:
     current = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
-    saved = {"task": "ps", **saved}  # checkpoints from before tasks existed are PS runs
+    # A setting added after the checkpoint was written had its default then (e.g. checkpoints from before tasks
+    # existed are PS runs, from before init_projector did not load a projector).
+    defaults = {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+                for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    saved = {**defaults, **saved}
     fixed = [f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in _RESUME_FIXED if saved.get(k) != current[k]]
     if fixed:
         raise ValueError(f"{path}: cannot resume with different " + "; ".join(fixed))
