@@ -56,8 +56,9 @@ pretrain() {  # geometry task: depth + normals from 1-4 images under uncontrolle
 
 light() { $RUN train "${DATA[@]}" --preset demo_light_only --out "$RUNS/light_only" "${PS[@]}"; }
 random() { $RUN train "${DATA[@]}" --preset demo --out "$RUNS/dual_random" "${PS[@]}"; }
-prior() {
-  $RUN train "${DATA[@]}" --preset demo --out "$RUNS/dual_prior" --init "$RUNS/pretrain/backbone.safetensors" "${PS[@]}"
+prior() {  # the pretrained backbone, frozen; the geometry projector starts from the pretrained one and trains
+  $RUN train "${DATA[@]}" --preset demo --out "$RUNS/dual_prior" --init "$RUNS/pretrain/backbone.safetensors" \
+    --init-projector "${PS[@]}"
 }
 
 train() {  # three processes side by side: (pretrain, then prior), light, random
@@ -96,8 +97,9 @@ weights = repo / "geoprior" / "weights"
 shutil.copyfile(runs / "dual_prior" / "model.safetensors", weights / "demo.safetensors")
 (weights / "demo.json").write_text(json.dumps({
     "preset": "demo", "inference": {"max_res": 512, "tile_size": 64, "scalable": True},
-    "what": "GeoUniPS 'demo' trained on this CPU on our rendered scenes; its small geometry backbone was pretrained "
-            "on depth + normals (geoprior train --task geometry) and is frozen, as VGGT is in GeoUniPS",
+    "what": "GeoUniPS 'demo' trained on this CPU on our rendered scenes; its small geometry branch was pretrained "
+            "on depth + normals (geoprior train --task geometry): the backbone is frozen, as VGGT is in GeoUniPS, "
+            "and the projector started from the pretrained one",
     "recipe": f"STEPS={steps} PRE_STEPS={pre_steps} examples/demo_recipe.sh render train eval ship",
     "heldout_mae_deg": prior}, indent=2) + "\n")
 print("shipped", weights / "demo.safetensors")

@@ -241,6 +241,9 @@ def test_ablation_reads_shipped_weights_with_their_sidecar(tmp_path: Path) -> No
     weights.with_suffix(".json").write_text(json.dumps({"preset": "micro", "inference": {"max_res": 48}}))
     model, cfg, note = load_run(weights)
     assert cfg.image_size == 48 and note == "shipped demo.safetensors" and isinstance(model, GeoUniPS)
+    scalable = {"preset": "micro", "inference": {"max_res": 512, "tile_size": 32, "scalable": True}}
+    weights.with_suffix(".json").write_text(json.dumps(scalable))
+    assert load_run(weights)[1].image_size == 32  # trained on 32² tiles: scored at 32², not at the 512² cap
 
 
 def _ddp_worker(rank: int, port: int, data: str, out: str, results: str) -> None:

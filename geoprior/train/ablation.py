@@ -5,7 +5,7 @@
 test folder) and ``PREFIX.json``. A run is read from ``RUN_DIR/model.safetensors`` when it has finished, else from
 ``RUN_DIR/checkpoints/last.pt`` (its row then says at which step), so a table can be made while runs continue.
 Each scene uses the same seeded subset of K images for every run; prediction at the run's training size
-(``image_size``) as one tile. A scene's mask is its mask file *and* its valid GT normals, for the model's input
+(``image_size``; for shipped weights the sidecar's tile of a scalable model, else its ``max_res``) as one tile. A scene's mask is its mask file *and* its valid GT normals, for the model's input
 and for the error alike, as in training: rendered scenes may have soft (blurred) mask files whose halo lies on
 the background, where no GT normal exists (scored as is, those pixels were about half the error).
 """
@@ -73,7 +73,10 @@ def _load_shipped(path: Path) -> tuple[nn.Module, TrainConfig, str]:
         raise FileNotFoundError(f"{path}: weights or their sidecar {sidecar.name} missing")
     meta = json.loads(sidecar.read_text())
     model = GeoUniPS.from_pretrained(path, meta["preset"])
-    size = int(meta.get("inference", {}).get("max_res", 64))
+    inference = meta.get("inference", {})
+    # The size the weights were trained at: the tile of a scalable model (trained on tiles, run in tiles of
+    # that size at any resolution), else its working size.
+    size = int(inference.get("tile_size", 64) if inference.get("scalable") else inference.get("max_res", 64))
     return model, TrainConfig(data=(str(path),), preset=meta["preset"], image_size=size), f"shipped {path.name}"
 
 
