@@ -1,10 +1,16 @@
-"""examples/finetune.py runs end to end (tiny settings) and its validation error falls."""
+"""examples/finetune.py runs end to end (tiny settings) and its validation error falls; the demo-model recipe
+(examples/demo_recipe.sh) runs every stage but ``ship`` on a tiny budget and writes its table."""
+import json
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "finetune.py"
+RECIPE = EXAMPLE.with_name("demo_recipe.sh")
 
 
 def test_finetune_example_smoke():
@@ -19,3 +25,22 @@ def test_finetune_example_smoke():
     # for at least half of the measured 93-degree fall; a model that does not learn stays near 136.
     assert 120 <= maes[0] <= 150
     assert maes[-1] < maes[0] - 45 and maes[-1] < maes[1] + 5
+
+
+def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
+    pytest.importorskip("mitsuba", reason="the recipe renders its data with mitsuba (pip install mitsuba)")
+    runs = tmp_path / "runs"
+    env = dict(os.environ, PY=sys.executable, RUNS=str(runs), TRAIN_SCENES="2", TEST_SCENES="1", STEPS="2",
+               PRE_STEPS="2")
+    stages = ["render", "pretrain", "prior", "light", "random", "eval"]  # not "ship": it writes geoprior/weights
+    log = subprocess.run(["bash", str(RECIPE), *stages], env=env, capture_output=True, text=True, timeout=900)
+    assert log.returncode == 0, log.stdout[-2000:] + log.stderr[-2000:]
+    assert (runs / "pretrain" / "backbone.safetensors").is_file()
+    prior_config = json.loads((runs / "dual_prior" / "config.json").read_text())
+    assert prior_config["init"].endswith("backbone.safetensors") and prior_config["init_projector"]
+    table = json.loads((runs / "table4.json").read_text())
+    assert table["ks"] == [1, 2, 4, 8, 16] and table["tests"] == {str(runs / "data" / "test_persp"): 1,
+                                                                  str(runs / "data" / "test_ortho"): 1}
+    rows = table["runs"]
+    assert len(rows) == 4 and all(row["note"] == "final" or row["note"].startswith("shipped") for row in rows.values())
+    assert all(0 < mae < 180 for row in rows.values() for mae in row["mean"].values())

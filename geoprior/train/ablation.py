@@ -5,9 +5,10 @@
 test folder) and ``PREFIX.json``. A run is read from ``RUN_DIR/model.safetensors`` when it has finished, else from
 ``RUN_DIR/checkpoints/last.pt`` (its row then says at which step), so a table can be made while runs continue.
 Each scene uses the same seeded subset of K images for every run; prediction at the run's training size
-(``image_size``; for shipped weights the sidecar's tile of a scalable model, else its ``max_res``) as one tile. A scene's mask is its mask file *and* its valid GT normals, for the model's input
-and for the error alike, as in training: rendered scenes may have soft (blurred) mask files whose halo lies on
-the background, where no GT normal exists (scored as is, those pixels were about half the error).
+(``image_size``; for shipped weights the sidecar's tile of a scalable model, else its ``max_res``) as one tile.
+A scene's mask is its mask file *and* its valid GT normals, for the model's input and for the error alike, as in
+training: rendered scenes may have soft (blurred) mask files whose halo lies on the background, where no GT
+normal exists (scored as is, those pixels were about half the error).
 """
 from __future__ import annotations
 
