@@ -5,7 +5,7 @@ predicts (``GeometryPretrainer``: backbone, projector and the task's head; the K
 on a seeded K-subset of each scene, at the training resolution. The last column is the floor of any
 prediction made on a G x G grid: the GT normals area-averaged to G x G and bilinearly upsampled back.
 
-    python benchmarks/geometry_prior.py RUN_DIR FOLDER [FOLDER ...] [--k 1,4,16] [--grid 8] [--size 64]
+    python benchmarks/geometry_prior.py RUN_DIR FOLDER [FOLDER ...] [--k 1,4,16] [--grid 8] [--max-scenes N]
 
 Not a test: pytest never collects this folder.
 """
@@ -38,6 +38,7 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=8, help="token grid of the floor column (112 / 14 = 8)")
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--max-scenes", type=int, default=None, help="the first N scenes of each folder")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = GeometryPretrainer(args.preset)
@@ -47,7 +48,7 @@ def main() -> None:
     print(f"| folder | {' | '.join(f'K = {k}' for k in ks)} | {args.grid}² floor |")
     print("|---|" + "---:|" * (len(ks) + 1))
     for folder in args.folders:
-        data = SceneDataset(find_scenes(folder), image_size=args.size, num_images=None, augment=False,
+        data = SceneDataset(find_scenes(folder)[: args.max_scenes], image_size=args.size, num_images=None, augment=False,
                             normalisation="max")
         row = []
         for k in ks:
