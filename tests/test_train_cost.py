@@ -2,6 +2,7 @@
 a real step, the working-resolution warning and the ``geoprior train`` lines."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -57,6 +58,28 @@ def test_meta_estimate_matches_a_real_step_and_leaves_the_rng_alone() -> None:
     assert estimate.total == estimate.weights + estimate.optimizer + estimate.activations
 
 
+def test_geometry_task_estimate_is_its_own_step_not_a_ps_step() -> None:
+    from geoprior.train import GeometryPretrainer
+
+    cfg = TrainConfig(data=("unused",), task="geometry", preset="micro", batch_size=1, num_images=(3, 3),
+                      pixel_samples=4096, dropout=0.0)
+    estimate = estimate_step_memory(cfg, 32)
+    with preserved_global_state():
+        model = GeometryPretrainer("micro").train()
+    assert estimate.weights == sum(t.numel() * t.element_size() for t in (*model.parameters(), *model.buffers()))
+    assert estimate.optimizer == 2 * 4 * sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+    def real_step() -> None:  # the pretrainer's forward and backward on real CPU tensors
+        out = model(torch.rand(1, 3, 3, 32, 32), torch.ones(1, 1, 32, 32))
+        sum(o.square().mean() for o in out.values()).backward()
+
+    with preserved_global_state():
+        real = peak_bytes(real_step)
+    assert estimate.activations == pytest.approx(real, rel=0.1)
+    # the decoder's pixel samples play no part in a geometry step
+    assert estimate_step_memory(dataclasses.replace(cfg, pixel_samples=64), 32) == estimate
+
+
 def test_resolution_warning_when_the_encoder_is_far_above_the_data() -> None:
     tiny = TrainConfig(data=("x",), preset="tiny")
     message = resolution_warning(tiny, 64)
@@ -78,8 +101,8 @@ def test_train_cli_says_the_cost_before_the_first_step(tmp_path: Path, capsys: p
         status, _, stderr = run_cli(capsys, *argv)
     assert status == 0, stderr
     lines = [line for line in stderr.splitlines() if line.startswith("geoprior train: ")]
-    assert lines[0].startswith("geoprior train: estimated memory per step and process (batch 1, up to 3 images of "
-                               "16x16, 32 pixel samples, preset micro): ")
+    assert lines[0].startswith("geoprior train: estimated memory per step and process (ps task, batch 1, up to 3 "
+                               "images of 16x16, 32 pixel samples, preset micro): ")
     assert any("encodes at 112x112" in line and "upsampled 7.0x" in line for line in lines)  # 112 / 16
     assert any("free on cpu: the run may be killed" in line for line in lines)
     assert (tmp_path / "run" / "model.safetensors").is_file()

@@ -84,19 +84,27 @@ class StepMemory:
 def estimate_step_memory(cfg: TrainConfig, image_size: int) -> StepMemory:
     """Memory of one step of ``cfg`` at the largest image count (``num_images[1]``), on ``image_size``² scenes.
 
+    The task's own model and step module (``cfg.task``): a PS step decodes ``pixel_samples`` pixels per scene,
+    another task's step maps (images, mask) to dense outputs, with a squared-output stand-in for its loss.
     Activations are counted in float32 (under ``precision="bf16"`` autocast holds less). The global RNGs are
     left untouched."""
-    from .loop import TrainingStep, apply_freeze, build_model  # cost.py is imported by loop.py
+    from .loop import apply_freeze  # cost.py is imported by loop.py
+    from .tasks import get_task
 
+    task = get_task(cfg.task)
     with torch.random.fork_rng(devices=[]), torch.device("meta"):
-        model = build_model(cfg)
-    frozen = apply_freeze(model, cfg.freeze)
-    net = TrainingStep(model, frozen).train()
+        model = task.build_model(cfg)
+    frozen = apply_freeze(model, cfg.freeze)  # type: ignore[arg-type]
+    net = task.step_module(model, frozen).train()
     G, K, S, N = cfg.batch_size, cfg.num_images[1], int(image_size), cfg.pixel_samples
 
     def step() -> None:
         images = torch.empty(G, K, 3, S, S, device="meta")
         mask = torch.ones(G, 1, S, S, device="meta")
+        if task.name != "ps":
+            loss = sum(out.square().mean() for out in net(images, mask).values())
+            loss.backward()  # type: ignore[union-attr]
+            return
         pixel_ids = torch.zeros(G, N, dtype=torch.long, device="meta")
         target = torch.empty(G, N, 3, device="meta")
         outputs = net(images, mask, pixel_ids)
@@ -167,8 +175,9 @@ def step_cost_report(cfg: TrainConfig, device: torch.device) -> tuple[list[str],
         memory = estimate_step_memory(cfg, size)
     except Exception as err:  # noqa: BLE001 -- an estimate must never stop a run
         return warnings, [f"could not estimate the memory of a step ({type(err).__name__}: {err})"]
-    notes = [f"estimated memory per step and process (batch {cfg.batch_size}, up to {cfg.num_images[1]} images of "
-             f"{size}x{size}, {cfg.pixel_samples} pixel samples, preset {cfg.preset}): {memory.describe()}; "
+    samples = f", {cfg.pixel_samples} pixel samples" if cfg.task == "ps" else ""
+    notes = [f"estimated memory per step and process ({cfg.task} task, batch {cfg.batch_size}, up to "
+             f"{cfg.num_images[1]} images of {size}x{size}{samples}, preset {cfg.preset}): {memory.describe()}; "
              "the process itself adds about 1 GiB on CPU"]
     free = available_memory(device)
     if free is not None and memory.total > free:
