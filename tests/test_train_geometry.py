@@ -134,6 +134,9 @@ def test_init_projector_starts_the_projector_from_the_pretrained_one(pretrained,
     save_safetensors(dict(default.state_dict()), whole)
     with pytest.raises(CheckpointError, match="init_projector needs"):
         load_init(GeoUniPS(get_config("micro")), whole, projector=True)
+    torch.save({"model": dict(default.state_dict())}, tmp_path / "other.pt")  # a .pt file is never a backbone file
+    with pytest.raises(CheckpointError, match="not a .pt file"):
+        load_init(GeoUniPS(get_config("micro")), tmp_path / "other.pt", projector=True)
 
 
 def test_a_checkpoint_from_before_a_new_setting_resumes_with_its_default(tmp_path: Path) -> None:

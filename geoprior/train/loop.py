@@ -90,7 +90,8 @@ class TrainConfig:
     ``init``: weights to start from (official ``ckpt.pytmodel``, our ``.safetensors``, VGGT-1B ``model.pt`` for
     the geometry backbone, or a full checkpoint of ours). ``init_projector``: with an ``init`` written by the
     geometry task (``backbone.safetensors``), also start the geometry branch's projector from the task's
-    pretrained projector (it stays trainable); by default only the backbone is taken. ``val_every``: None validates at each epoch end, 0 never.
+    pretrained projector (it stays trainable); by default only the backbone is taken. ``val_every``: None
+    validates at each epoch end, 0 never.
     ``task``: a registered :class:`~geoprior.train.tasks.Task` ("ps": photometric stereo; "geometry": depth and
     normals, :mod:`geoprior.train.geometry`).
     ``num_threads`` and ``deterministic`` change process-wide torch settings (``torch.set_num_threads``,
@@ -220,6 +221,9 @@ def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"init checkpoint not found: {path}")
+    if projector and path.suffix in (".pt", ".pth"):
+        raise CheckpointError(f"{path}: init_projector needs a geometry-task backbone.safetensors "
+                              "(geoprior train --task geometry), not a .pt file")
     if path.suffix in (".pt", ".pth"):
         obj = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(obj, Mapping) and "model_config" in obj and isinstance(obj.get("model"), Mapping):
