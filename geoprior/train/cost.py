@@ -22,8 +22,8 @@ from torch.utils._pytree import tree_leaves
 if TYPE_CHECKING:
     from .loop import TrainConfig
 
-__all__ = ["StepMemory", "available_memory", "estimate_step_memory", "peak_bytes", "resolution_warning",
-           "step_cost_report", "training_image_size"]
+__all__ = ["StepMemory", "available_memory", "dense_example_step", "estimate_step_memory", "example_inputs",
+           "peak_bytes", "resolution_warning", "step_cost_report", "training_image_size"]
 
 #: Warn when the encoder works at this many times (or more) the side of the training images.
 UPSAMPLING_WARN = 4.0
@@ -81,12 +81,24 @@ class StepMemory:
                 f"activations and gradients {self.activations / gb:.2f})")
 
 
+def example_inputs(cfg: TrainConfig, image_size: int) -> tuple[Tensor, Tensor]:
+    """Meta-device (images [G, K, 3, S, S], mask [G, 1, S, S]) at the run's largest image count K."""
+    G, K, S = cfg.batch_size, cfg.num_images[1], int(image_size)
+    return torch.empty(G, K, 3, S, S, device="meta"), torch.ones(G, 1, S, S, device="meta")
+
+
+def dense_example_step(net: torch.nn.Module, cfg: TrainConfig, image_size: int) -> None:
+    """Forward + backward of a step module mapping (images, mask) to a dict of dense outputs, on meta inputs
+    (:func:`example_inputs`), with a squared-output stand-in for the task's loss."""
+    loss = sum(out.square().mean() for out in net(*example_inputs(cfg, image_size)).values())
+    loss.backward()  # type: ignore[union-attr]
+
+
 def estimate_step_memory(cfg: TrainConfig, image_size: int) -> StepMemory:
     """Memory of one step of ``cfg`` at the largest image count (``num_images[1]``), on ``image_size``² scenes.
 
-    The task's own model and step module (``cfg.task``): a PS step decodes ``pixel_samples`` pixels per scene,
-    another task's step maps (images, mask) to dense outputs, with a squared-output stand-in for its loss.
-    Activations are counted in float32 (under ``precision="bf16"`` autocast holds less). The global RNGs are
+    It runs the task's own model, step module and ``example_step`` (``cfg.task``; :func:`dense_example_step`
+    when it has none). Activations are counted in float32 (under ``precision="bf16"`` autocast holds less). The global RNGs are
     left untouched."""
     from .loop import apply_freeze  # cost.py is imported by loop.py
     from .tasks import get_task
@@ -96,22 +108,8 @@ def estimate_step_memory(cfg: TrainConfig, image_size: int) -> StepMemory:
         model = task.build_model(cfg)
     frozen = apply_freeze(model, cfg.freeze)  # type: ignore[arg-type]
     net = task.step_module(model, frozen).train()
-    G, K, S, N = cfg.batch_size, cfg.num_images[1], int(image_size), cfg.pixel_samples
-
-    def step() -> None:
-        images = torch.empty(G, K, 3, S, S, device="meta")
-        mask = torch.ones(G, 1, S, S, device="meta")
-        if task.name != "ps":
-            loss = sum(out.square().mean() for out in net(images, mask).values())
-            loss.backward()  # type: ignore[union-attr]
-            return
-        pixel_ids = torch.zeros(G, N, dtype=torch.long, device="meta")
-        target = torch.empty(G, N, 3, device="meta")
-        outputs = net(images, mask, pixel_ids)
-        loss = sum(torch.nn.functional.mse_loss(outputs[k], target) for k in ("base", "normal") if k in outputs)
-        loss.backward()  # type: ignore[union-attr]
-
-    activations = peak_bytes(step)
+    run_step = task.example_step or dense_example_step
+    activations = peak_bytes(lambda: run_step(net, cfg, int(image_size)))
     weights = sum(t.numel() * t.element_size() for t in (*model.parameters(), *model.buffers()))
     trainable = sum(p.numel() * p.element_size() for p in model.parameters() if p.requires_grad)
     return StepMemory(weights, 2 * trainable, activations)

@@ -63,6 +63,7 @@ from geoprior.io.atomic import atomic_write, atomic_write_text
 from geoprior.models import GeoUniPS, get_config
 from geoprior.precision import PRECISIONS
 
+from .cost import example_inputs
 from .losses import normal_mse_loss
 from .tasks import Task, get_task, register_task
 
@@ -761,7 +762,17 @@ def _ps_evaluate(model: nn.Module, val_set: SceneDataset, cfg: TrainConfig, devi
                     pixel_samples=cfg.val_pixel_samples, seed=cfg.seed, device=device)
 
 
-PS_TASK: Task = register_task(Task("ps", build_model, _datasets, TrainingStep, _ps_losses, _ps_evaluate))
+def _ps_example_step(net: nn.Module, cfg: TrainConfig, image_size: int) -> None:
+    """The memory estimate's PS step (meta device): ``pixel_samples`` decoded pixels per scene, the PS loss."""
+    images, mask = example_inputs(cfg, image_size)
+    pixel_ids = torch.zeros(cfg.batch_size, cfg.pixel_samples, dtype=torch.long, device="meta")
+    target = torch.empty(cfg.batch_size, cfg.pixel_samples, 3, device="meta")
+    outputs = net(images, mask, pixel_ids)
+    normal_mse_loss(outputs, target)[0].backward()
+
+
+PS_TASK: Task = register_task(Task("ps", build_model, _datasets, TrainingStep, _ps_losses, _ps_evaluate,
+                                   example_step=_ps_example_step))
 
 
 def _optimise(net: nn.Module, optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,

@@ -28,7 +28,9 @@ class Task:
     wraps in DDP (every trainable weight must take part in its forward). losses(net, batch, cfg, device) ->
     (total loss, named parts), forward included, run under the loop's autocast. evaluate(model, val_set, cfg,
     device) -> the validation figure logged as ``val_mae`` (lower is better). export(model, run_dir) -> extra
-    files written by rank 0 next to ``model.safetensors`` at the end (None: none).
+    files written by rank 0 next to ``model.safetensors`` at the end (None: none). example_step(net, cfg,
+    image_size) -> None: one forward + backward of the step module on meta-device inputs of the run's largest
+    shapes, for the memory estimate (None: :func:`~geoprior.train.cost.dense_example_step`).
     """
 
     name: str
@@ -38,6 +40,7 @@ class Task:
     losses: Callable[[nn.Module, Mapping[str, Any], Any, torch.device], tuple[Tensor, dict[str, Tensor]]]
     evaluate: Callable[[nn.Module, Any, Any, torch.device], float]
     export: Callable[[nn.Module, Path], None] | None = None
+    example_step: Callable[[nn.Module, Any, int], None] | None = None
 
 
 _TASKS: dict[str, Task] = {}
