@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from geoprior.checkpoint import read_state_dict
 from geoprior.data import SceneDataset, SceneKey, find_scenes
 from geoprior.eval.metrics import mean_angular_error
-from geoprior.train.geometry import GeometryPretrainer
+from geoprior.train.geometry import GeometryPretrainer, set_normal_error
 
 
 def _error(normal: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> float:
@@ -52,13 +52,7 @@ def main() -> None:
                             normalisation="max")
         row = []
         for k in ks:
-            errors = []
-            for i in range(len(data)):
-                sample = data[SceneKey(i, 1000 + i, k)]
-                with torch.inference_mode():
-                    out = model(sample["images"][None], sample["mask"][None])
-                errors.append(_error(F.normalize(out["normal"][0].mean(0), dim=0), sample["normal"], sample["mask"]))
-            row.append(np.mean(errors))
+            row.append(np.mean([set_normal_error(model, data[SceneKey(i, 1000 + i, k)]) for i in range(len(data))]))
         floor = []
         for i in range(len(data)):
             sample = data[SceneKey(i, 0, 1)]

@@ -35,7 +35,7 @@ from .loop import TrainConfig, TrainingStep, _datasets
 from .tasks import Task, register_task
 
 __all__ = ["GEOMETRY_TASK", "GeometryPretrainer", "affine_invariant_depth_loss", "backbone_state",
-           "geometry_losses"]
+           "geometry_losses", "set_normal_error"]
 
 #: Prefix of the task's projector and head in ``backbone.safetensors`` (ignored when it initialises GeoUniPS).
 TASK_PREFIX = "geometry_task."
@@ -130,18 +130,23 @@ def _build(cfg: TrainConfig) -> GeometryPretrainer:
     return GeometryPretrainer(cfg.preset)
 
 
+def set_normal_error(model: nn.Module, sample: Mapping[str, Tensor], device: torch.device | str = "cpu") -> float:
+    """Mean angular error (degrees, object mask) of a pretrainer's normals for one scene sample: the K per-image
+    predictions averaged. sample: images [K, 3, S, S], mask [1, S, S], normal [3, S, S] (a SceneDataset item)."""
+    with torch.inference_mode():
+        out = model(sample["images"][None].to(device), sample["mask"][None].to(device))
+    normal = F.normalize(out["normal"][0].float().mean(0), dim=0).cpu()
+    return float(mean_angular_error(normal.permute(1, 2, 0).numpy(), sample["normal"].permute(1, 2, 0).numpy(),
+                                    sample["mask"][0].numpy() > 0, protocol="mask"))
+
+
 def _evaluate(model: nn.Module, dataset: SceneDataset, cfg: TrainConfig, device: torch.device) -> float:
-    """Mean over scenes of the normals' mean angular error (degrees, object mask), the set's predictions averaged."""
+    """Mean over scenes of :func:`set_normal_error`, each on a seeded subset of ``val_num_images`` images."""
     model.eval()
-    errors = []
-    with torch.random.fork_rng(devices=[]), torch.inference_mode():
-        for i, scene in enumerate(dataset.scenes):
-            sample = dataset[SceneKey(i, derive_seed(cfg.seed, i, 4), min(cfg.val_num_images, len(scene.images)))]
-            out = model(sample["images"][None].to(device), sample["mask"][None].to(device))
-            normal = F.normalize(out["normal"][0].float().mean(0), dim=0).cpu()
-            errors.append(mean_angular_error(normal.permute(1, 2, 0).numpy(),
-                                             sample["normal"].permute(1, 2, 0).numpy(),
-                                             sample["mask"][0].numpy() > 0, protocol="mask"))
+    with torch.random.fork_rng(devices=[]):
+        errors = [set_normal_error(model, dataset[SceneKey(i, derive_seed(cfg.seed, i, 4),
+                                                           min(cfg.val_num_images, len(scene.images)))], device)
+                  for i, scene in enumerate(dataset.scenes)]
     return float(np.mean(errors))
 
 
