@@ -349,6 +349,50 @@ def test_bilateral_raises_when_it_does_not_converge() -> None:
         integrate(truth.normals, method="bini", max_iter=2, tol=1e-12)
 
 
+def _grid_laplacian(n: int, weights: np.ndarray):
+    """Weighted 4-neighbour graph Laplacian of an n x n grid plus 1e-3 I (an SPD M-matrix), CSR."""
+    from scipy import sparse
+
+    idx = np.arange(n * n).reshape(n, n)
+    i = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
+    j = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
+    w = sparse.coo_matrix((weights, (i, j)), shape=(n * n, n * n))
+    w = w + w.T
+    return (sparse.diags(np.asarray(w.sum(axis=1)).ravel() + 1e-3) - w).tocsr()
+
+
+def test_amg_hierarchy_is_rebuilt_by_iteration_count_and_solves_repeat_exactly(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("pyamg")
+    from geoprior.surface.linear import AMG_SETUP_ITERATIONS, SparseSolver
+
+    rng = np.random.default_rng(0)
+    n, edges = 64, 2 * 64 * 63
+    uniform = _grid_laplacian(n, np.ones(edges))
+    close = _grid_laplacian(n, np.full(edges, 1.01))
+    rough = _grid_laplacian(n, 10 ** rng.uniform(-4, 0, edges))  # the first hierarchy preconditions it badly
+    rhs = rng.standard_normal(n * n)
+
+    def run() -> tuple[list[np.ndarray], list[int], list[int]]:
+        solver, ys, iterations, builds = SparseSolver("amg"), [], [], []
+        for matrix in (uniform, close, rough, rough):
+            y, count = solver.solve(matrix, rhs)
+            ys.append(y)
+            iterations.append(count)
+            builds.append(solver.builds)
+        return ys, iterations, builds
+
+    ys, iterations, builds = run()
+    assert iterations[1] <= iterations[0] + AMG_SETUP_ITERATIONS  # kept: a near-identical system
+    assert iterations[2] > iterations[0] + AMG_SETUP_ITERATIONS  # too many extra iterations: rebuilt for the next
+    assert builds == [1, 1, 1, 2] and iterations[3] < iterations[2] / 4
+    clock = iter(range(0, 10**9, 12345))  # a clock that races, as on a loaded machine: nothing may depend on it
+    monkeypatch.setattr("time.perf_counter", lambda: float(next(clock)))
+    again, iterations_again, builds_again = run()
+    assert (iterations_again, builds_again) == (iterations, builds)
+    assert all(np.array_equal(a, b) for a, b in zip(ys, again))
+
+
 # ----------------------------------------------------------------------------------------------- predictor
 
 

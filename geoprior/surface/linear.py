@@ -2,7 +2,8 @@
 
 Backends: ``"direct"`` (sparse LU, small problems), ``"amg"`` (conjugate gradients preconditioned by a pyamg
 classical (Ruge-Stuben) hierarchy, which suits these M-matrices; kept across re-weighted solves and rebuilt once
-the extra CG iterations it costs exceed the time of building a new one) and ``"cg"``
+a solve needs more extra CG iterations than a new hierarchy costs, ``AMG_SETUP_ITERATIONS``: a rule on iteration
+counts, not on clocks, so that the same input gives the same depth on any machine and load) and ``"cg"``
 (Jacobi-preconditioned conjugate gradients, no extra dependency, slow on large grids). ``"auto"`` picks direct
 up to 6 000 unknowns, then amg if pyamg imports, else cg. Memory of every backend is linear in the unknowns
 except direct (fill-in), which is why it is kept to small problems.
@@ -15,17 +16,20 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import time
 from typing import Literal
 
 import numpy as np
 
-__all__ = ["ConvergenceError", "SparseSolver", "import_scipy"]
+__all__ = ["AMG_SETUP_ITERATIONS", "ConvergenceError", "SparseSolver", "import_scipy"]
 
 _logger = logging.getLogger(__name__)
 
 Backend = Literal["auto", "direct", "amg", "cg"]
 _DIRECT_MAX = 6_000
+#: The cost of building a pyamg hierarchy in preconditioned CG iterations: 6-8 on 128²-256² bilateral solves
+#: (2-core AMD EPYC, 2026-12-16). A kept hierarchy is rebuilt after a solve that needed more iterations than
+#: this over the count of its first solve.
+AMG_SETUP_ITERATIONS = 8
 
 
 class ConvergenceError(RuntimeError):
@@ -75,7 +79,7 @@ class SparseSolver:
         self.backend = backend
         self.rtol, self.maxiter = float(rtol), maxiter
         self._hierarchy = None
-        self._iters_at_build, self._fresh, self._setup_s = 0, False, 0.0
+        self._iters_at_build, self._fresh = 0, False
         self.total_iterations = 0
         self.builds = 0
 
@@ -116,7 +120,6 @@ class SparseSolver:
         def callback(_: np.ndarray) -> None:
             count[0] += 1
 
-        start = time.perf_counter()
         y, info = linalg.cg(matrix, rhs, x0=x0, rtol=rtol, atol=0.0, maxiter=maxiter, M=preconditioner,
                             callback=callback)
         self.total_iterations += count[0]
@@ -124,10 +127,9 @@ class SparseSolver:
             raise ConvergenceError(f"conjugate gradients ({backend}) did not reach rtol {rtol:g} in {maxiter} "
                                    "iterations")
         if backend == "amg":
-            elapsed = time.perf_counter() - start
             if self._fresh:
                 self._iters_at_build, self._fresh = count[0], False
-            elif (count[0] - self._iters_at_build) * elapsed / max(count[0], 1) > self._setup_s:
+            elif count[0] - self._iters_at_build > AMG_SETUP_ITERATIONS:
                 self._hierarchy = None  # the extra iterations cost more than a new hierarchy: rebuild next solve
         return y, count[0]
 
@@ -135,9 +137,7 @@ class SparseSolver:
         import pyamg
 
         if self._hierarchy is None:
-            start = time.perf_counter()
             self._hierarchy = pyamg.ruge_stuben_solver(matrix, max_coarse=100, coarse_solver="pinv")
-            self._setup_s = time.perf_counter() - start
             self.builds += 1
             self._fresh = True
         return self._hierarchy.aspreconditioner(cycle="V")
