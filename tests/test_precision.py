@@ -52,9 +52,10 @@ def test_fp32_policy_is_the_plain_path(demo):
         assert torch.equal(model(images, mask, generator=0, precision=PrecisionPolicy()), ref)
 
 
-# Bands around the values measured on this input (benchmarks/precision.py, docs/performance.md): mixed 0.05°,
-# bf16 0.10°, model.to(bfloat16) 0.15°. The lower ends prove that bf16 really ran.
-BANDS = {"mixed": (0.01, 0.15), "bf16": (0.03, 0.30)}
+# Bands around the values measured on this input with the shipped demo model (docs/performance.md): mixed 0.15°
+# (geometry branch 0.15°, light branch 0.005°), bf16 0.17°, model.to(bfloat16) 0.24°; the upper end of mixed is
+# the 0.35°. The lower ends prove that bf16 really ran.
+BANDS = {"mixed": (0.03, 0.35), "bf16": (0.04, 0.50)}
 
 
 @pytest.mark.parametrize("mode", ["mixed", "bf16"])
