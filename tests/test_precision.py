@@ -52,8 +52,8 @@ def test_fp32_policy_is_the_plain_path(demo):
         assert torch.equal(model(images, mask, generator=0, precision=PrecisionPolicy()), ref)
 
 
-# Bands around the values measured on this input with the shipped demo model (docs/performance.md): mixed 0.15°
-# (geometry branch 0.15°, light branch 0.005°), bf16 0.17°, model.to(bfloat16) 0.24°; the upper end of mixed is
+# Bands around the values measured on this input with the shipped demo model (docs/performance.md): mixed 0.13°
+# (geometry branch 0.13°, light branch 0.003°), bf16 0.17°, model.to(bfloat16) 0.26°; the upper end of mixed is
 # the 0.35°. The lower ends prove that bf16 really ran.
 BANDS = {"mixed": (0.03, 0.35), "bf16": (0.04, 0.50)}
 
