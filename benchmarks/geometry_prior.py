@@ -48,8 +48,8 @@ def main() -> None:
     print(f"| folder | {' | '.join(f'K = {k}' for k in ks)} | {args.grid}² floor |")
     print("|---|" + "---:|" * (len(ks) + 1))
     for folder in args.folders:
-        data = SceneDataset(find_scenes(folder)[: args.max_scenes], image_size=args.size, num_images=None, augment=False,
-                            normalisation="max")
+        data = SceneDataset(find_scenes(folder)[: args.max_scenes], image_size=args.size, num_images=None,
+                            augment=False, normalisation="max")
         row = []
         for k in ks:
             row.append(np.mean([set_normal_error(model, data[SceneKey(i, 1000 + i, k)]) for i in range(len(data))]))

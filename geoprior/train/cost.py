@@ -98,8 +98,8 @@ def estimate_step_memory(cfg: TrainConfig, image_size: int) -> StepMemory:
     """Memory of one step of ``cfg`` at the largest image count (``num_images[1]``), on ``image_size``² scenes.
 
     It runs the task's own model, step module and ``example_step`` (``cfg.task``; :func:`dense_example_step`
-    when it has none). Activations are counted in float32 (under ``precision="bf16"`` autocast holds less). The global RNGs are
-    left untouched."""
+    when it has none). Activations are counted in float32 (under ``precision="bf16"`` autocast holds less).
+    The global RNGs are left untouched."""
     from .loop import apply_freeze  # cost.py is imported by loop.py
     from .tasks import get_task
 
