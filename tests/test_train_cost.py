@@ -80,6 +80,18 @@ def test_geometry_task_estimate_is_its_own_step_not_a_ps_step() -> None:
     assert estimate_step_memory(dataclasses.replace(cfg, pixel_samples=64), 32) == estimate
 
 
+def test_cost_line_names_pixel_samples_only_for_a_task_that_samples_pixels(tmp_path: Path) -> None:
+    from geoprior.train.cost import step_cost_report
+
+    write_perp_scenes(tmp_path / "data", 1)
+    common = dict(data=(str(tmp_path / "data"),), preset="micro", batch_size=1, num_images=(3, 3), pixel_samples=32)
+    with preserved_global_state():
+        _, ps_notes = step_cost_report(TrainConfig(**common), torch.device("cpu"))
+        _, geo_notes = step_cost_report(TrainConfig(task="geometry", **common), torch.device("cpu"))
+    assert "(ps task, batch 1, up to 3 images of 32x32, 32 pixel samples, preset micro)" in ps_notes[0]
+    assert "(geometry task, batch 1, up to 3 images of 32x32, preset micro)" in geo_notes[0]
+
+
 def test_resolution_warning_when_the_encoder_is_far_above_the_data() -> None:
     tiny = TrainConfig(data=("x",), preset="tiny")
     message = resolution_warning(tiny, 64)

@@ -173,7 +173,9 @@ def step_cost_report(cfg: TrainConfig, device: torch.device) -> tuple[list[str],
         memory = estimate_step_memory(cfg, size)
     except Exception as err:  # noqa: BLE001 -- an estimate must never stop a run
         return warnings, [f"could not estimate the memory of a step ({type(err).__name__}: {err})"]
-    samples = f", {cfg.pixel_samples} pixel samples" if cfg.task == "ps" else ""
+    from .tasks import get_task
+
+    samples = f", {cfg.pixel_samples} pixel samples" if get_task(cfg.task).samples_pixels else ""
     notes = [f"estimated memory per step and process ({cfg.task} task, batch {cfg.batch_size}, up to "
              f"{cfg.num_images[1]} images of {size}x{size}{samples}, preset {cfg.preset}): {memory.describe()}; "
              "the process itself adds about 1 GiB on CPU"]

@@ -772,7 +772,7 @@ def _ps_example_step(net: nn.Module, cfg: TrainConfig, image_size: int) -> None:
 
 
 PS_TASK: Task = register_task(Task("ps", build_model, _datasets, TrainingStep, _ps_losses, _ps_evaluate,
-                                   example_step=_ps_example_step))
+                                   example_step=_ps_example_step, samples_pixels=True))
 
 
 def _optimise(net: nn.Module, optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,

@@ -30,7 +30,8 @@ class Task:
     device) -> the validation figure logged as ``val_mae`` (lower is better). export(model, run_dir) -> extra
     files written by rank 0 next to ``model.safetensors`` at the end (None: none). example_step(net, cfg,
     image_size) -> None: one forward + backward of the step module on meta-device inputs of the run's largest
-    shapes, for the memory estimate (None: :func:`~geoprior.train.cost.dense_example_step`).
+    shapes, for the memory estimate (None: :func:`~geoprior.train.cost.dense_example_step`). samples_pixels: the
+    step decodes ``cfg.pixel_samples`` sampled pixels (the PS task), so the cost report names them.
     """
 
     name: str
@@ -41,6 +42,7 @@ class Task:
     evaluate: Callable[[nn.Module, Any, Any, torch.device], float]
     export: Callable[[nn.Module, Path], None] | None = None
     example_step: Callable[[nn.Module, Any, int], None] | None = None
+    samples_pixels: bool = False
 
 
 _TASKS: dict[str, Task] = {}
