@@ -1,12 +1,17 @@
-"""Full-resolution prediction of a small model trained on 64² tiles: a 512×512 object through the scalable mode.
+"""Full-resolution prediction of a small model trained on 64² tiles: a 512×512 object, two ways.
 
 The issue-12 target: a 512×512 object gets 512×512 normals within ~30 s on the 2-core CPU. The model is a
 ``demo``-preset GeoUniPS (the shipped demo weights, or ``--checkpoint``, or ``--random``; the cost does not depend
-on the weights, the error column does), run by
-:class:`geoprior.predict.Predictor` with ``max_res=512, tile_size=64, scalable=True`` (8 × 8 polyphase tiles, each a
-64² network run over the whole field of view), on the analytic blob of ``geoprior demo`` rendered at 512².
-Each K is timed with the tiles run one after another (``tile_workers=1``, torch on ``--threads``) and in parallel
-(``tile_workers`` = ``--threads``, one intra-op thread each: the Predictor's default on a CPU).
+on the weights, the error column does) run by :class:`geoprior.predict.Predictor` at ``max_res=512, tile_size=64``
+on the analytic blob of ``geoprior demo`` rendered at 512², in two modes:
+
+* ``one tile`` (the shipped sidecar's): the encoder once, the decoder at every pixel of the working grid, its
+  pixel chunks (``--pixel-samples``, the sidecar's 1024 by default) spread over the workers;
+* ``scalable``: 64² polyphase tiles, each a network run over the whole field of view, in chunks of 10000
+  (one per tile).
+
+Each is timed with one worker (torch on ``--threads``) and with ``--threads`` workers of one intra-op thread each
+(the Predictor's default on a CPU).
 
     python benchmarks/demo_fullres.py [--k 1,16] [--threads 2] [--checkpoint PATH]
 
@@ -32,6 +37,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--tile", type=int, default=64)
+    parser.add_argument("--pixel-samples", type=int, default=None, help="one-tile chunk (default: the sidecar's)")
+    parser.add_argument("--modes", default="one tile,scalable")
     parser.add_argument("--checkpoint", default=None, help="demo-preset weights (default: the shipped demo model)")
     parser.add_argument("--random", action="store_true", help="random weights instead")
     args = parser.parse_args()
@@ -39,16 +46,22 @@ def main() -> None:
     checkpoint = args.checkpoint or files("geoprior.weights").joinpath("demo.safetensors")
     model = GeoUniPS.from_preset("demo") if args.random else GeoUniPS.from_pretrained(checkpoint, "demo")
     scene = render_blob(size=args.size, num_lights=16, seed=0)
-    print("| K | working size | tiles | output | tile workers | time (s) | MAE (deg) |\n|---|---|---|---|---|---|---|")
+    modes = {"one tile": dict(scalable=False, pixel_samples=args.pixel_samples),
+             "scalable": dict(scalable=True, pixel_samples=10000)}
+    print("| K | mode | working size | tiles | pixel chunk | output | workers | time (s) | MAE (deg) |\n"
+          "|---|---|---|---|---|---|---|---|---|")
     for k in (int(v) for v in args.k.split(",")):
-        for workers in dict.fromkeys((1, args.threads)):
-            predictor = Predictor(model, max_res=args.size, tile_size=args.tile, scalable=True, tile_workers=workers)
-            start = time.perf_counter()
-            pred = predictor.predict(list(scene.images), scene.mask, max_images=k)
-            elapsed = time.perf_counter() - start
-            mae = mean_angular_error(pred.normals, scene.normals, scene.mask)
-            print(f"| {k} | {pred.working_size} | {pred.tiles} | {pred.normals.shape[0]}×{pred.normals.shape[1]} | "
-                  f"{workers} | {elapsed:.1f} | {mae:.2f} |", flush=True)
+        for mode in args.modes.split(","):
+            for workers in dict.fromkeys((1, args.threads)):
+                predictor = Predictor(model, max_res=args.size, tile_size=args.tile, tile_workers=workers,
+                                      **modes[mode])
+                start = time.perf_counter()
+                pred = predictor.predict(list(scene.images), scene.mask, max_images=k)
+                elapsed = time.perf_counter() - start
+                mae = mean_angular_error(pred.normals, scene.normals, scene.mask)
+                print(f"| {k} | {mode} | {pred.working_size} | {pred.tiles} | {predictor.pixel_samples} | "
+                      f"{pred.normals.shape[0]}×{pred.normals.shape[1]} | {workers} | {elapsed:.1f} | {mae:.2f} |",
+                      flush=True)
 
 
 if __name__ == "__main__":

@@ -96,7 +96,7 @@ if why or "final" not in rows["dual, pretrained frozen prior"]["note"]:
 weights = repo / "geoprior" / "weights"
 shutil.copyfile(runs / "dual_prior" / "model.safetensors", weights / "demo.safetensors")
 (weights / "demo.json").write_text(json.dumps({
-    "preset": "demo", "inference": {"max_res": 512, "tile_size": 64, "scalable": True},
+    "preset": "demo", "inference": {"max_res": 512, "tile_size": 64, "scalable": False, "pixel_samples": 1024},
     "what": "GeoUniPS 'demo' trained on this CPU on our rendered scenes; its small geometry branch was pretrained "
             "on depth + normals (geoprior train --task geometry): the backbone is frozen, as VGGT is in GeoUniPS, "
             "and the projector started from the pretrained one",

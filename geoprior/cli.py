@@ -219,7 +219,7 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
     """What a result depends on, stored in result.json: a rerun reuses a result only if they are the same."""
     return {"seed": args.seed, "max_images": args.max_images, "protocol": args.protocol,
             "max_res": predictor.max_res, "tile_size": predictor.tile_size, "dtype": args.dtype,
-            "scalable": predictor.scalable, "pixel_samples": args.pixel_samples, "formats": sorted(args.format),
+            "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args), **source}
 
 
@@ -304,7 +304,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "working_size": prediction.working_size if prediction else None,
             "tiles": prediction.tiles if prediction else None,
             "scalable": predictor.scalable,
-            "pixel_samples": args.pixel_samples,
+            "pixel_samples": predictor.pixel_samples,
             **source,
             "settings": settings,
             "surface": {k: surface_record[k] for k in ("method", "iterations", "energy", "time_s")}
@@ -420,7 +420,7 @@ def _eval_settings(args: argparse.Namespace, predictor: Predictor | None, source
     if predictor is not None:
         settings.update(max_res=predictor.max_res, tile_size=predictor.tile_size, dtype=args.dtype,
                         precision=predictor.precision.name, scalable=predictor.scalable,
-                        pixel_samples=args.pixel_samples, **source)
+                        pixel_samples=predictor.pixel_samples, **source)
     if args.method in _PRIOR_METHODS:
         settings.update({key: getattr(args, key) for key in ("vggt", "vggt_config", "moge", "moge_sizes", "focal",
                                                              "prior_resolution")})
@@ -620,7 +620,8 @@ def _model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None
                        help="cap of the working resolution (default 512, or the checkpoint's own setting)")
     group.add_argument("--tile-size", type=_positive_int, default=None,
                        help="working-size step and scalable tile (default: official 512, or the checkpoint's own)")
-    group.add_argument("--pixel-samples", type=_positive_int, default=10000, help="decoder chunk size (10000)")
+    group.add_argument("--pixel-samples", type=_positive_int, default=None,
+                       help="decoder chunk size (default: official 10000, or the checkpoint's own)")
     group.add_argument("--scalable", action=argparse.BooleanOptionalAction, default=None,
                        help="polyphase tiles: network memory independent of size (default: the model's sidecar)")
     group.add_argument("--protocol", choices=("auto", "mask", "gt_valid"), default="auto",

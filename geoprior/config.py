@@ -127,15 +127,17 @@ class GeoUniPSConfig:
 @dataclass(frozen=True)
 class InferenceDefaults:
     """Working-resolution defaults a model is best run at (:class:`~geoprior.Predictor` uses them when not told
-    otherwise): the official 512 / 512, or what a checkpoint's sidecar ``"inference"`` entry says. ``scalable``:
-    a model trained on small tiles runs at full resolution in polyphase tiles (sidecar ``"scalable": true``)."""
+    otherwise): the official 512 / 512 / 10000, or what a checkpoint's sidecar ``"inference"`` entry says.
+    ``scalable``: a model trained on small tiles runs at full resolution in polyphase tiles (sidecar
+    ``"scalable": true``). ``pixel_samples``: the decoder's chunk (its cross-pixel attention grows with its square)."""
 
     max_res: int = 512
     tile_size: int = 512
     scalable: bool = False
+    pixel_samples: int = 10000
 
     @classmethod
     def from_sidecar(cls, sidecar: dict) -> InferenceDefaults:
         values = sidecar.get("inference") or {}
-        return cls(**{k: int(values[k]) for k in ("max_res", "tile_size") if k in values},
+        return cls(**{k: int(values[k]) for k in ("max_res", "tile_size", "pixel_samples") if k in values},
                    scalable=bool(values.get("scalable", False)))

@@ -307,6 +307,17 @@ def _weights_key(model: nn.Module) -> tuple:
 # ----------------------------------------------------------------------------------------------- predictor
 
 
+def _covered(chunks: Sequence[Sequence[Tensor]], like: Tensor) -> Tensor:
+    """[B, 1, h, w] on ``like``'s device: 1 at the pixels of ``chunks`` (host ids into the h x w grid of ``like``
+    [B, C, h, w], a list per stack), else 0; built on the host, one transfer."""
+    B, _, h, w = like.shape
+    keep = torch.zeros(B, h * w, dtype=like.dtype)
+    for b, stack in enumerate(chunks):
+        for ids in stack:
+            keep[b, ids] = 1
+    return keep.view(B, 1, h, w).to(like.device)
+
+
 class Predictor:
     """GeoUniPS inference on images in memory, like Segment Anything's ``SamPredictor``.
 
@@ -322,11 +333,13 @@ class Predictor:
     Memory knobs: ``pixel_samples`` (decoder chunk, cost grows with its square), ``tile_size`` (polyphase tile of
     the scalable mode, and the step of the working-size rule), ``max_res`` (cap of the working size h).
     ``tile_workers``: tiles of the scalable mode run at once, each on one intra-op thread (None: on a CPU, as many
-    as torch has threads; elsewhere 1). The per-pixel stages are dominated by small kernels that do not profit
-    from intra-op threads, so on a CPU this is the faster way to use the cores; the result is the same tile by
-    tile. While tiles run in parallel, ``torch.set_num_threads(1)`` is in force process-wide (restored after).
-    ``max_res`` / ``tile_size`` left None take the model's ``inference_defaults`` (set from a checkpoint's sidecar
-    by ``GeoUniPS.from_pretrained``; the official 512 / 512 otherwise), as ``geoprior predict`` does.
+    as torch has threads; elsewhere 1); when the network runs as one tile, its context is computed once and its
+    pixel chunks are spread over the workers instead. The per-pixel stages are dominated by small kernels that do
+    not profit from intra-op threads, so on a CPU this is the faster way to use the cores; the result is the same
+    tile by tile and chunk by chunk. While workers run, ``torch.set_num_threads(1)`` is in force process-wide
+    (restored after). ``max_res`` / ``tile_size`` / ``scalable`` / ``pixel_samples`` left None take the model's
+    ``inference_defaults`` (set from a checkpoint's sidecar by ``GeoUniPS.from_pretrained``; the official 512 /
+    512 / off / 10000 otherwise), as ``geoprior predict`` does.
 
     The caller's module is not changed: each network call runs in eval mode and the train/eval flags are put back
     afterwards (so a Predictor built for validation mid-training leaves dropout on). The model is used on its own
@@ -344,13 +357,13 @@ class Predictor:
         max_res: int | None = None,
         tile_size: int | None = None,
         scalable: bool | None = None,
-        pixel_samples: int = 10000,
+        pixel_samples: int | None = None,
         margin: int = 8,
         rectangular: Rectangular = "auto",
         precision: PrecisionLike = "auto",
         tile_workers: int | None = None,
     ) -> None:
-        if pixel_samples < 1:
+        if pixel_samples is not None and pixel_samples < 1:
             raise ValueError(f"pixel_samples must be >= 1, got {pixel_samples}")
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
@@ -384,7 +397,8 @@ class Predictor:
         self.precision = policy
         self.max_res, self.tile_size, self.scalable = (
             max_res, tile_size, bool(defaults.scalable if scalable is None else scalable))
-        self.pixel_samples, self.margin, self.rectangular = int(pixel_samples), int(margin), rectangular
+        self.pixel_samples = int(defaults.pixel_samples if pixel_samples is None else pixel_samples)
+        self.margin, self.rectangular = int(margin), rectangular
         self.tile_workers = tile_workers
         self.reset_images()
 
@@ -411,6 +425,16 @@ class Predictor:
 
     def _num_tiles_per_side(self, size: int) -> int:
         return size // self.tile_size if self.scalable and size % self.tile_size == 0 else 1
+
+    def _chunk_groups(self, job: tuple, groups: int, images: Tensor, mask: Tensor, m: int) -> list[tuple]:
+        """Split one tile's job into ``groups`` jobs on the same lighting context (encoded here if not cached),
+        each with every ``groups``-th pixel chunk of each stack; a chunk is decoded on its own (across its own
+        pixels only), so the result is the tile's, pixel for pixel."""
+        ky, kx, chunks, glc = job
+        if glc is None:
+            with torch.inference_mode():
+                glc = self.model.encode(images[..., ky::m, kx::m], mask[..., ky::m, kx::m], precision=self.precision)
+        return [(ky, kx, [stack[g::groups] for stack in chunks], glc) for g in range(groups)]
 
     def set_images(self, images: np.ndarray | Sequence[np.ndarray], mask: np.ndarray | None = None, *,
                    max_images: int | None = None, seed: int = 0) -> PreparedImages:
@@ -487,7 +511,7 @@ class Predictor:
                 chunks = [split_into_chunks(torch.from_numpy(np.flatnonzero(tb)), samples, gen) for tb in tile_host]
                 jobs.append((ky, kx, chunks, context[t] if context is not None else None))
 
-        def run(job: tuple) -> None:
+        def run(job: tuple) -> Tensor:
             ky, kx, chunks, glc = job
             with torch.inference_mode():  # thread-local: entered in each worker
                 tile_mask = mask[..., ky::m, kx::m]
@@ -498,18 +522,23 @@ class Predictor:
                 normals = self.model.decode(glc, tile_images, tile_mask, decoder_resolution=tile_images.shape[-1],
                                             pixel_samples=samples, generator=None, chunks=chunks,
                                             precision=self.precision)
-                out[..., ky::m, kx::m] = normals.float() * (tile_mask > 0)
+                normals = normals.float()
+                return normals * _covered(chunks, normals)  # only the job's own pixels
 
-        workers = self._workers_for(len(jobs))
         with _eval_mode(self.model):
+            tiles = len(jobs)
+            groups = self._workers_for(max(len(stack) for stack in jobs[0][2])) if tiles == 1 else 1
+            if groups > 1:  # one tile: its context once, then its pixel chunks spread over the workers
+                jobs = self._chunk_groups(jobs[0], groups, images, mask, m)
+            workers = self._workers_for(len(jobs))
             if workers > 1:
                 with _one_intra_op_thread(), ThreadPoolExecutor(workers, thread_name_prefix="geoprior-tile") as pool:
-                    for _ in pool.map(run, jobs):
-                        pass
+                    results = list(pool.map(run, jobs))
             else:
-                for job in jobs:
-                    run(job)
-        self._last_tiles = len(jobs)
+                results = [run(job) for job in jobs]
+        for (ky, kx, _, _), normals in zip(jobs, results):  # disjoint pixels: each sum adds to exact zeros
+            out[..., ky::m, kx::m] += normals
+        self._last_tiles = tiles
         return out
 
     def predict(self, images: np.ndarray | Sequence[np.ndarray] | None = None, mask: np.ndarray | None = None, *,

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import torch
 
+from geoprior.config import InferenceDefaults
 from geoprior.cli import build_parser, default_checkpoint, main
 from geoprior.eval.runner import (
     evaluate_dataset,
@@ -103,11 +104,12 @@ def test_parser_has_the_commands_and_the_shipped_demo_model_loads() -> None:
     assert ckpt is not None and ckpt.name == "demo.safetensors" and ckpt.stat().st_size < 20 * 2**20
     model, source = load_model(None)
     assert source["preset"] == "demo" and source["checkpoint"] == str(ckpt) and not source["random_weights"]
-    # the library gives the same model and settings: preset inferred, sidecar read (64² tiles, full-res scalable)
+    # the library gives the same model and settings: preset inferred, sidecar read (trained on 64² tiles, run up to
+    # 512² as one tile, the decoder at every pixel in chunks of 1024)
     library = GeoUniPS.from_pretrained(ckpt)
-    assert library.preset == "demo" and (library.inference_defaults.max_res, library.inference_defaults.tile_size) \
-        == (model.inference_defaults.max_res, model.inference_defaults.tile_size) == (512, 64)
-    assert library.inference_defaults.scalable and model.inference_defaults.scalable
+    assert library.preset == "demo" and library.inference_defaults == model.inference_defaults
+    assert library.inference_defaults == InferenceDefaults(max_res=512, tile_size=64, scalable=False,
+                                                           pixel_samples=1024)
     assert all(torch.equal(a, b) for a, b in zip(library.state_dict().values(), model.state_dict().values()))
 
 

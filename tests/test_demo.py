@@ -25,10 +25,10 @@ def test_demo_writes_pictures_and_results(tmp_path):
     assert set(results["methods"]) == {"woodham", "geounips"}
     assert results["checkpoint"].endswith("demo.safetensors")
     assert results["methods"]["woodham"]["mae_deg"] < 10  # calibrated least squares on a glossy blob: 3.7 measured
-    # GeoUniPS, the shipped demo weights in their sidecar's scalable 64² tiles, 48² scene: measured 11.11 (seed 0),
-    # 12.81 (1), 9.87 (2) deg; band = that range widened by its width on each side. Random weights score ~80,
-    # 512² defaults fail the band only in time, a lost preset fails to load.
-    assert 6.9 <= results["methods"]["geounips"]["mae_deg"] <= 15.8
+    # GeoUniPS, the shipped demo weights as their sidecar says (one tile, decoder chunks of 1024), 48² scene:
+    # measured 11.12 (seed 0), 12.81 (1), 9.93 (2) deg; band = that range widened by its width on each side. Random
+    # weights score ~80, 512² defaults fail the band only in time, a lost preset fails to load.
+    assert 7.0 <= results["methods"]["geounips"]["mae_deg"] <= 15.7
     summary = cv2.imread(str(out / "summary.png"))
     assert summary is not None and summary.shape[1] == 6 * 192
     assert summary.shape[0] == 2 * (192 + 22)  # a row for K = 16 and a row for K = 1

@@ -219,6 +219,33 @@ def test_scalable_tiles_are_polyphase_and_exact() -> None:
     np.testing.assert_array_equal(b.mask, a.mask)
 
 
+def test_one_tile_spreads_its_pixel_chunks_over_the_workers_with_the_sequential_result(micro: GeoUniPS,
+                                                                                       monkeypatch) -> None:
+    rng = np.random.default_rng(6)
+    images = random_stack(rng, 3, 48, 48, np.float32)
+    mask = np.zeros((48, 48), bool)
+    mask[4:44, 6:40] = True  # 1360 pixels: 14 chunks of 100
+    threads = torch.get_num_threads()
+    calls: dict[str, list] = {"encode": [], "decode": []}
+    try:
+        torch.set_num_threads(1)  # both on one thread (as each worker runs), so that the context is the same too
+        sequential = Predictor(micro, tile_size=48, max_res=48, pixel_samples=100, tile_workers=1).predict(images, mask)
+        encode, decode = micro.encode, micro.decode
+        monkeypatch.setattr(micro, "encode", lambda *a, **k: calls["encode"].append(1) or encode(*a, **k))
+        monkeypatch.setattr(micro, "decode", lambda *a, **k: calls["decode"].append(k["chunks"]) or decode(*a, **k))
+        parallel = Predictor(micro, tile_size=48, max_res=48, pixel_samples=100, tile_workers=3).predict(images, mask)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+    assert parallel.tiles == sequential.tiles == 1
+    assert len(calls["encode"]) == 1  # one context, shared by the three chunk groups
+    assert sorted(len(c[0]) for c in calls["decode"]) == [4, 5, 5]  # every third of the 14 chunks
+    assert sorted(int(i) for c in calls["decode"] for ids in c[0] for i in ids) == sorted(np.flatnonzero(
+        Predictor(micro, tile_size=48, max_res=48).set_images(images, mask).mask).tolist())  # each pixel once
+    np.testing.assert_array_equal(parallel.normals, sequential.normals)
+    np.testing.assert_array_equal(parallel.mask, sequential.mask)
+
+
 def test_parallel_tiles_give_the_sequential_result_and_restore_the_thread_count(micro: GeoUniPS) -> None:
     rng = np.random.default_rng(5)
     images = random_stack(rng, 3, 96, 96, np.float32)
@@ -378,7 +405,9 @@ def test_predictor_defaults_come_from_the_model() -> None:
     model = GeoUniPS.from_pretrained(default_checkpoint())  # config="auto" + sidecar, as the CLI
     assert model.preset == "demo"
     predictor = Predictor(model)
-    assert (predictor.max_res, predictor.tile_size, predictor.scalable) == (512, 64, True)  # the shipped sidecar's
-    assert not Predictor(model, scalable=False).scalable
+    settings = (predictor.max_res, predictor.tile_size, predictor.scalable, predictor.pixel_samples)
+    assert settings == (512, 64, False, 1024)  # the shipped sidecar's
+    assert Predictor(model, scalable=True).scalable
     assert (Predictor(PixelNet()).max_res, Predictor(PixelNet()).tile_size) == (512, 512)
+    assert Predictor(PixelNet()).pixel_samples == 10000
     assert Predictor(model, max_res=128).max_res == 128

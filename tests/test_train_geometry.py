@@ -232,6 +232,12 @@ def test_a_sidecar_can_ask_for_the_scalable_tiled_mode(tmp_path: Path) -> None:
     model.inference_defaults = defaults
     predictor = Predictor(model)
     assert predictor.scalable and predictor.tile_size == 64 and predictor.max_res == 512
+    assert predictor.pixel_samples == 10000  # the official chunk unless the sidecar names one
+    chunked = InferenceDefaults.from_sidecar({"inference": {"max_res": 512, "tile_size": 64, "pixel_samples": 1024}})
+    model.inference_defaults = chunked
+    assert Predictor(model).pixel_samples == 1024 and Predictor(model, pixel_samples=77).pixel_samples == 77
+    with pytest.raises(ValueError, match="pixel_samples"):
+        Predictor(model, pixel_samples=0)
 
 
 def test_ablation_reads_shipped_weights_with_their_sidecar(tmp_path: Path) -> None:

@@ -5,7 +5,8 @@
 test folder) and ``PREFIX.json``. A run is read from ``RUN_DIR/model.safetensors`` when it has finished, else from
 ``RUN_DIR/checkpoints/last.pt`` (its row then says at which step), so a table can be made while runs continue.
 Each scene uses the same seeded subset of K images for every run; prediction at the run's training size
-(``image_size``; for shipped weights the sidecar's tile of a scalable model, else its ``max_res``) as one tile.
+(``image_size``; for shipped weights the sidecar's ``tile_size``, else its ``max_res``) as one tile, in decoder
+chunks of ``HELD_OUT_PIXEL_SAMPLES`` (one chunk per 64² scene) whatever a sidecar asks for.
 A scene's mask is its mask file *and* its valid GT normals, for the model's input and for the error alike, as in
 training: rendered scenes may have soft (blurred) mask files whose halo lies on the background, where no GT
 normal exists (scored as is, those pixels were about half the error).
@@ -32,7 +33,10 @@ from geoprior.io.datasets import PSObject, read_object
 from .loop import CHECKPOINT_FORMAT, TrainConfig, _load_model_state, load_init
 from .tasks import get_task
 
-__all__ = ["evaluate_runs", "format_table", "load_run", "main"]
+__all__ = ["HELD_OUT_PIXEL_SAMPLES", "evaluate_runs", "format_table", "load_run", "main"]
+
+#: The decoder chunk of the held-out protocol, for every run alike (the official default).
+HELD_OUT_PIXEL_SAMPLES = 10000
 
 
 def load_run(run_dir: str | Path) -> tuple[nn.Module, TrainConfig, str]:
@@ -75,9 +79,9 @@ def _load_shipped(path: Path) -> tuple[nn.Module, TrainConfig, str]:
     meta = json.loads(sidecar.read_text())
     model = GeoUniPS.from_pretrained(path, meta["preset"])
     inference = meta.get("inference", {})
-    # The size the weights were trained at: the tile of a scalable model (trained on tiles, run in tiles of
-    # that size at any resolution), else its working size.
-    size = int(inference.get("tile_size", 64) if inference.get("scalable") else inference.get("max_res", 64))
+    # The size the weights were trained at: their tile (a model trained on tiles runs on larger images in tiles
+    # of that size, or as one tile with the decoder at every pixel), else their working size.
+    size = int(inference.get("tile_size", inference.get("max_res", 64)))
     return model, TrainConfig(data=(str(path),), preset=meta["preset"], image_size=size), f"shipped {path.name}"
 
 
@@ -104,7 +108,7 @@ def evaluate_runs(tests: Sequence[str | Path], runs: Sequence[tuple[str, str | P
             out["runs"][label] = {"note": f"not available ({err})", "by_test": {}, "mean": {}}
             continue
         size = cfg.image_size or 64
-        predictor = Predictor(model, max_res=size, tile_size=size)
+        predictor = Predictor(model, max_res=size, tile_size=size, pixel_samples=HELD_OUT_PIXEL_SAMPLES)
         by_test: dict[str, dict[str, float]] = {}
         pooled: dict[str, list[float]] = {}
         for test, scenes in objects.items():
