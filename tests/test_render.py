@@ -122,6 +122,38 @@ def test_sampling_is_deterministic_and_varied() -> None:
     assert ortho.kind == "orthographic" and ortho.fov_deg is None
 
 
+def test_lighting_modes_and_object_count_are_chosen() -> None:
+    capture = RenderConfig(size=24, num_images=6, lighting=("directional", "point"), max_objects=1)
+    specs = [sample_scene(scene_rng(2, i), capture) for i in range(12)]
+    kinds = {light.kind for spec in specs for image in spec.lights for light in image}
+    assert kinds == {"directional", "point"}
+    assert all(len(spec.lights[k]) == 1 for spec in specs for k in range(6))  # no mixes: one light per image
+    assert {len(spec.objects) for spec in specs} == {1}
+    only_env = sample_scene(scene_rng(2, 0), RenderConfig(size=24, num_images=4, lighting=("environment",)))
+    assert {light.kind for image in only_env.lights for light in image} == {"environment"}
+    default = [sample_scene(scene_rng(2, i), TINY) for i in range(12)]  # all modes, up to three objects
+    assert len({light.kind for spec in default for image in spec.lights for light in image}) >= 3
+    assert max(len(spec.objects) for spec in default) > 1
+    for bad in ((), ("sun",), ("point", "point")):
+        with pytest.raises(ValueError, match="lighting modes"):
+            RenderConfig(lighting=bad)
+
+
+def test_cli_lighting_and_max_objects(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "out"
+    code = cli_main(["render", str(out), "--scenes", "2", "--size", "16", "--images", "3", "--spp", "2",
+                     "--max-depth", "2", "--lighting", "directional", "--max-objects", "1", "--variant", VARIANT])
+    assert code == 0
+    for i in range(2):
+        meta = json.loads((out / f"scene_00000{i}.data" / "scene.json").read_text())
+        assert len(meta["objects"]) == 1
+        assert [light["type"] for image in meta["lights"] for light in image] == ["directional"] * 3
+    with pytest.raises(SystemExit):
+        cli_main(["render", str(tmp_path / "bad"), "--scenes", "1", "--lighting", "directional,sun"])
+    assert "lighting modes must be distinct names" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 def test_procedural_shapes_are_valid() -> None:
     rng = np.random.default_rng(0)
     for name in (*PROCEDURAL_SHAPES, "sphere"):

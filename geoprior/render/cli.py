@@ -28,6 +28,17 @@ def _focal_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _lighting(text: str) -> tuple[str, ...]:
+    from geoprior.render.lights import check_lighting_modes
+
+    modes = tuple(m.strip() for m in text.split(",") if m.strip())
+    try:
+        check_lighting_modes(modes)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+    return modes
+
+
 def _shard(text: str) -> tuple[int, int]:
     from geoprior.render.writer import parse_shard
 
@@ -62,6 +73,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--sensor", action="store_true",
                         help="camera-like images: shot/read noise, 8- or 16-bit PNGs, soft mask edges (per scene)")
     parser.add_argument("--exr", action="store_true", help="also write normal.exr (float32)")
+    parser.add_argument("--lighting", type=_lighting, default=None,
+                        help="per-image lighting modes to draw from, comma-separated, out of directional, point, "
+                             "environment, mixed (default: all four); directional,point looks like a dark-room "
+                             "capture")
+    parser.add_argument("--max-objects", type=int, default=3, help="at most this many objects per scene (default 3)")
     parser.set_defaults(func=run)
     return parser
 
@@ -78,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     config = RenderConfig(
         size=args.size, num_images=args.images, spp=args.spp, focal_range=args.focal_range,
         orthographic=args.orthographic, max_depth=args.max_depth, sensor=args.sensor,
+        max_objects=args.max_objects, **({"lighting": args.lighting} if args.lighting else {}),
         meshes=tuple(list_mesh_files(args.meshes)) if args.meshes else (),
         hdris=tuple(list_hdri_files(args.hdris)) if args.hdris else (),
     )

@@ -23,6 +23,7 @@ from .files import list_files
 
 __all__ = [
     "HDRI_EXTENSIONS",
+    "LIGHTING_MODES",
     "Light",
     "environment_image",
     "light_dict",
@@ -33,6 +34,8 @@ __all__ = [
 
 HDRI_EXTENSIONS = (".exr", ".hdr")
 LIGHTING_MODES = ("directional", "point", "environment", "mixed")
+#: How often each lighting mode is drawn per image; a subset of modes keeps these weights, renormalised.
+MODE_WEIGHTS = {"directional": 0.4, "point": 0.2, "environment": 0.15, "mixed": 0.25}
 
 
 @dataclass(frozen=True)
@@ -132,6 +135,14 @@ def _hdri_mean(path: str) -> float:
     return float(np.sum(image.mean(-1) * weight) / (np.sum(weight) * image.shape[1]))
 
 
+def check_lighting_modes(modes: tuple[str, ...]) -> None:
+    """Raise ValueError unless ``modes`` is a non-empty set of :data:`LIGHTING_MODES` without repeats."""
+    unknown = [m for m in modes if m not in LIGHTING_MODES]
+    if not modes or unknown or len(set(modes)) != len(modes):
+        raise ValueError(f"lighting modes must be distinct names out of {', '.join(LIGHTING_MODES)}; got "
+                         f"{', '.join(modes) or 'none'}")
+
+
 def sample_lighting(
     rng: np.random.Generator,
     num_images: int,
@@ -140,7 +151,7 @@ def sample_lighting(
     scene_radius: float,
     hdris: list[Path] | None = None,
     modes: tuple[str, ...] = LIGHTING_MODES,
-    mode_probs: tuple[float, ...] = (0.4, 0.2, 0.15, 0.25),
+    mode_probs: tuple[float, ...] | None = None,
     max_angle_deg: float = 75.0,
 ) -> list[list[Light]]:
     """Lights for each of ``num_images`` images (camera frame, scene centre at (0, 0, -scene_distance)).
@@ -148,8 +159,12 @@ def sample_lighting(
     Each image draws a mode: one directional light, one point light (1.5-4 scene radii from the centre), the scene's
     environment under a random rotation, or a mix (1-3 directional/point lights, plus the environment half the
     time). The scene's environment is one procedural map (seeded) or, when ``hdris`` is given, one of those files.
-    Directions lie within ``max_angle_deg`` of the viewing axis.
+    Directions lie within ``max_angle_deg`` of the viewing axis. ``modes``: the modes drawn from, with
+    ``mode_probs`` (None: their :data:`MODE_WEIGHTS`).
     """
+    check_lighting_modes(modes)
+    if mode_probs is None:
+        mode_probs = tuple(MODE_WEIGHTS[m] for m in modes)
     if len(modes) != len(mode_probs):
         raise ValueError(f"{len(modes)} modes but {len(mode_probs)} probabilities")
     probs = np.asarray(mode_probs, dtype=np.float64)

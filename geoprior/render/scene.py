@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from geoprior.render.camera import Camera, frame_camera, sample_focal, sensor_dict
-from geoprior.render.lights import Light, light_dict, sample_lighting
+from geoprior.render.lights import LIGHTING_MODES, Light, check_lighting_modes, light_dict, sample_lighting
 from geoprior.render.materials import Material, material_dict, sample_material
 from geoprior.render.sensor import sample_sensor
 from geoprior.render.shapes import PROCEDURAL_SHAPES, TriMesh, load_mesh, make_shape
@@ -106,7 +106,9 @@ def choose_variant(requested: str = "auto") -> str:
 class RenderConfig:
     """What to generate. size: image side in pixels; focal_range in mm (36 mm sensor) unless ``orthographic``;
     meshes/hdris: user files (None: procedural only); mesh_prob: chance an object is a user mesh when meshes are
-    given; max_depth: path length (2 = direct light only); sensor: draw a :class:`~geoprior.render.sensor.SensorModel`
+    given; max_objects: at most this many objects per scene; lighting: the per-image lighting modes drawn from
+    (:data:`~geoprior.render.lights.LIGHTING_MODES`, e.g. ``("directional", "point")`` for a dark-room capture);
+    max_depth: path length (2 = direct light only); sensor: draw a :class:`~geoprior.render.sensor.SensorModel`
     per scene (noise, 8/16-bit quantisation, soft mask edges) that the writer applies."""
 
     size: int = 128
@@ -122,8 +124,10 @@ class RenderConfig:
     max_depth: int = 5
     texture_prob: float = 0.5
     sensor: bool = False
+    lighting: tuple[str, ...] = LIGHTING_MODES
 
     def __post_init__(self) -> None:
+        check_lighting_modes(self.lighting)
         if self.size < 8:
             raise ValueError(f"size must be >= 8 pixels, got {self.size}")
         if self.num_images < 1 or self.spp < 1 or self.max_objects < 1:
@@ -250,7 +254,7 @@ def sample_scene(rng: np.random.Generator, config: RenderConfig) -> SceneSpec:
     camera = frame_camera(centre, radius, (config.size, config.size), focal_mm=focal,
                           margin=float(rng.uniform(1.02, 1.15)))
     lights = sample_lighting(rng, config.num_images, scene_distance=camera.distance, scene_radius=radius,
-                             hdris=list(config.hdris) or None)
+                             hdris=list(config.hdris) or None, modes=config.lighting)
     seeds = tuple(int(s) for s in rng.integers(2**31, size=config.num_images))
     meta = {"sensor": sample_sensor(rng).to_json()} if config.sensor else {}  # drawn last: other draws unchanged
     return SceneSpec(camera, tuple(objects), tuple(tuple(l) for l in lights), config.spp, config.max_depth, seeds,
