@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import cv2
@@ -114,6 +115,31 @@ def test_size_mismatch_names_the_file(tmp_path: Path) -> None:
     folder, _, _ = _make_ps_folder(tmp_path, num_images=2)
     _write_rgb(folder / "L03.png", np.full((H + 1, W, 3), 9, np.uint8))
     with pytest.raises(ValueError, match=r"L03\.png.*size"):
+        read_ps_folder(folder)
+
+
+def test_rendered_scene_json_lights(tmp_path: Path) -> None:
+    """Lights come from a render's scene.json by file name, only when each image has one directional light;
+    light_directions.txt wins; a broken scene.json names itself."""
+    folder, _, _ = _make_ps_folder(tmp_path, num_images=2)
+
+    def directional(d: list[float], c: list[float]) -> list[dict]:
+        return [{"type": "directional", "direction": d, "intensity": 2.0, "colour": c}]
+
+    images = [{"file": "L02.png", "lights": directional([0.0, 0.6, 0.8], [1.0, 0.5, 0.5])},
+              {"file": "L01.png", "lights": directional([0.6, 0.0, 0.8], [1.0, 1.0, 1.0])}]
+    (folder / "scene.json").write_text(json.dumps({"images": images}))
+    obj = read_ps_folder(folder)
+    np.testing.assert_allclose(obj.light_dirs, [[0.6, 0.0, 0.8], [0.0, 0.6, 0.8]], atol=1e-7)
+    np.testing.assert_allclose(obj.light_intensities, [[2.0, 2.0, 2.0], [2.0, 1.0, 1.0]])
+    images[0]["lights"] += directional([0.0, 0.0, 1.0], [1.0, 1.0, 1.0])  # two lights in one image
+    (folder / "scene.json").write_text(json.dumps({"images": images}))
+    assert read_ps_folder(folder).light_dirs is None
+    np.savetxt(folder / "light_directions.txt", [[0.0, 0.0, 1.0]] * 2)
+    assert read_ps_folder(folder).light_dirs[0, 2] == 1.0
+    (folder / "light_directions.txt").unlink()
+    (folder / "scene.json").write_text(json.dumps({"images": images[:1]}))  # L01.png is not described
+    with pytest.raises(ValueError, match=r"scene\.json.*not a readable"):
         read_ps_folder(folder)
 
 

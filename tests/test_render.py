@@ -109,6 +109,34 @@ def test_lambertian_sphere_shading_matches_normals() -> None:
     assert shadow.any() and image[shadow].max() < 1e-4  # attached shadow is black
 
 
+def test_directional_scene_reads_as_calibrated_and_woodham_recovers_it(tmp_path: Path) -> None:
+    """A rendered scene with one directional light per image gives its lights from scene.json (camera frame,
+    intensity x colour), so calibrated least squares runs on it and recovers the sphere."""
+    from geoprior.eval import mean_angular_error, woodham
+
+    camera = frame_camera(np.zeros(3), 1.0, (40, 40), focal_mm=None)
+    dirs = np.array([[0.5, 0.2, 0.84], [-0.4, 0.3, 0.87], [0.1, -0.5, 0.86], [-0.2, -0.1, 0.97]])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    colours = [(1.0, 0.9, 0.8), (0.7, 1.0, 1.0), (1.0, 1.0, 1.0), (0.9, 0.9, 1.0)]
+    lights = tuple((Light("directional", 0.6 + 0.2 * k, colours[k], direction=tuple(float(v) for v in d)),)
+                   for k, d in enumerate(dirs))
+    sphere = SceneObject("sphere", 0, IDENTITY, 1.0, (0.0, 0.0, 0.0), Material("diffuse", (1.0, 1.0, 1.0)))
+    spec = SceneSpec(camera, (sphere,), lights, spp=32, max_depth=2, render_seeds=(1, 2, 3, 4))
+    path = write_scene(tmp_path, 0, spec, render_scene(spec, variant=VARIANT), seed=0)
+    obj = read_ps_folder(path)
+    np.testing.assert_allclose(obj.light_dirs, dirs, atol=1e-6)
+    np.testing.assert_allclose(obj.light_intensities, [np.multiply(0.6 + 0.2 * k, colours[k]) for k in range(4)],
+                               atol=1e-6)
+    lit = _interior(obj.mask) & np.all(obj.normal_gt @ dirs.T > 0.2, axis=-1)  # no attached shadow in any image
+    normals = woodham(obj.images, obj.light_dirs, lit, obj.light_intensities)
+    assert mean_angular_error(normals, obj.normal_gt, lit) < 2.0
+    mixed = SceneSpec(camera, (sphere,), lights[:1] + ((Light("point", 1.0, direction=(0.0, 0.0, 1.0),
+                                                               position=(0.0, 0.0, 0.0)),),) + lights[2:],
+                      spp=4, max_depth=2, render_seeds=(1, 2, 3, 4))
+    point = read_ps_folder(write_scene(tmp_path, 1, mixed, render_scene(mixed, variant=VARIANT), seed=0))
+    assert point.light_dirs is None and point.light_intensities is None  # a point light has no one direction
+
+
 def test_sampling_is_deterministic_and_varied() -> None:
     a = sample_scene(scene_rng(3, 5), TINY).to_json()
     b = sample_scene(scene_rng(3, 5), TINY).to_json()

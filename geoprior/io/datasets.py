@@ -9,6 +9,7 @@ Frames: normals and light directions are x right, y up, z toward the camera (DiL
 from __future__ import annotations
 
 import io
+import json
 import logging
 import re
 from collections.abc import Callable, Sequence
@@ -196,6 +197,26 @@ def _read_matrix(path: Path, num_rows: int) -> np.ndarray:
     return values.astype(np.float32)
 
 
+def _rendered_lights(path: Path, files: Sequence[Path]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Calibrated (directions [K, 3], intensities [K, 3]) from a ``geoprior render`` ``scene.json`` when each of
+    ``files`` was lit by one directional light (intensity times colour, per channel); None otherwise: point,
+    environment or mixed lighting has no single direction per image."""
+    try:
+        record = json.loads(path.read_text())
+        by_file = {image["file"]: image["lights"] for image in record["images"]}
+        lights = [by_file[f.name] for f in files]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not a readable geoprior render scene description ({err})") from err
+    if not all(len(image) == 1 and image[0].get("type") == "directional" for image in lights):
+        return None
+    dirs = np.array([image[0]["direction"] for image in lights], dtype=np.float64)
+    intensities = np.array([np.multiply(image[0]["intensity"], image[0]["colour"]) for image in lights])
+    if dirs.shape != (len(files), 3) or intensities.shape != (len(files), 3) or not (
+            np.isfinite(dirs).all() and np.isfinite(intensities).all()):
+        raise ValueError(f"{path}: directional lights must have a finite 3-vector direction and colour")
+    return dirs.astype(np.float32), intensities.astype(np.float32)
+
+
 def _optional_mask(path: Path, size: tuple[int, int]) -> np.ndarray | None:
     if not path.is_file():
         return None
@@ -270,7 +291,8 @@ def read_ps_folder(path: PathLike, *, prefix: str = "L") -> PSObject:
     GT normals: the first of :data:`GT_NORMAL_FILES` present (``normal.png``, ``normal.tif``, ``gt_normal.png``:
     the official loader's order, decoded 2v/max - 1; then ``Normal_gt.png``, DiLiGenT's v/128 - 1). Mask: the
     official rule of :func:`object_mask` (``mask.png``, else the GT's valid pixels); ``meta["mask_source"]`` says
-    which. Optional ``light_directions.txt`` / ``light_intensities.txt``.
+    which. Optional ``light_directions.txt`` / ``light_intensities.txt``; without them, a ``geoprior render``
+    scene whose images each have one directional light gives its lights from ``scene.json``.
     """
     folder = _require_dir(path)
     files = sorted(p for p in folder.iterdir() if p.name.startswith(prefix) and _is_image(p))
@@ -284,6 +306,11 @@ def read_ps_folder(path: PathLike, *, prefix: str = "L") -> PSObject:
         key: _read_matrix(folder / name, len(files)) if (folder / name).is_file() else None
         for key, name in (("dirs", "light_directions.txt"), ("intensities", "light_intensities.txt"))
     }
+    if lights["dirs"] is None and (folder / "scene.json").is_file():
+        rendered = _rendered_lights(folder / "scene.json", files)
+        if rendered is not None:
+            lights = {"dirs": rendered[0], "intensities": lights["intensities"]
+                      if lights["intensities"] is not None else rendered[1]}
     return PSObject(
         name=folder.name.removesuffix(".data"),
         images=images,
