@@ -120,7 +120,7 @@ def test_size_mismatch_names_the_file(tmp_path: Path) -> None:
 
 def test_rendered_scene_json_lights(tmp_path: Path) -> None:
     """Lights come from a render's scene.json by file name, only when each image has one directional light;
-    light_directions.txt wins; a broken scene.json names itself."""
+    light_directions.txt wins; any other scene.json leaves the object uncalibrated."""
     folder, _, _ = _make_ps_folder(tmp_path, num_images=2)
 
     def directional(d: list[float], c: list[float]) -> list[dict]:
@@ -138,9 +138,10 @@ def test_rendered_scene_json_lights(tmp_path: Path) -> None:
     np.savetxt(folder / "light_directions.txt", [[0.0, 0.0, 1.0]] * 2)
     assert read_ps_folder(folder).light_dirs[0, 2] == 1.0
     (folder / "light_directions.txt").unlink()
-    (folder / "scene.json").write_text(json.dumps({"images": images[:1]}))  # L01.png is not described
-    with pytest.raises(ValueError, match=r"scene\.json.*not a readable"):
-        read_ps_folder(folder)
+    for other in ({"images": images[:1]}, {"objects": []}, [1, 2], "{not json"):  # L01.png not described, ...
+        (folder / "scene.json").write_text(other if isinstance(other, str) else json.dumps(other))
+        obj = read_ps_folder(folder)  # some other tool's scene.json: read as uncalibrated
+        assert obj.light_dirs is None and obj.light_intensities is None and obj.images.shape[0] == 2
 
 
 def test_bit_depth_mismatch_names_the_file(tmp_path: Path) -> None:

@@ -300,3 +300,26 @@ def test_ablation_scores_a_soft_mask_only_where_the_gt_exists() -> None:
     assert _object_with_gt_mask(PSObject("no mask", obj.images, normal_gt=gt)).mask.sum() == 16
     with pytest.raises(ValueError, match="needs GT normals"):
         _object_with_gt_mask(PSObject("no gt", obj.images, mask=halo))
+
+
+def test_ablation_has_a_calibrated_least_squares_row(tmp_path: Path) -> None:
+    from geoprior.eval import mean_angular_error, woodham
+    from geoprior.io import read_object, write_normal_png
+    from geoprior.synthetic import render_blob, write_diligent
+
+    scene = render_blob(size=32, num_lights=8, seed=3)
+    write_diligent(scene, tmp_path / "lit" / "blobPNG")
+    result = evaluate_runs([tmp_path / "lit"], [("least squares", "woodham")], [1, 4, 8])
+    row = result["runs"]["least squares"]
+    assert set(row["mean"]) == {"K=4", "K=8"} and "Woodham" in row["note"]  # no cell below three lights
+    obj = read_object(tmp_path / "lit" / "blobPNG")  # as stored: 16-bit images, 8-bit GT normals
+    direct = woodham(obj.images, obj.light_dirs, obj.mask, obj.light_intensities)
+    assert row["mean"]["K=8"] == pytest.approx(float(mean_angular_error(direct, obj.normal_gt, obj.mask)), abs=1e-4)
+    assert row["mean"]["K=8"] < 8 and row["mean"]["K=4"] > row["mean"]["K=8"] - 1
+    dark = tmp_path / "uncalibrated" / "blob.data"  # the same scene as a plain object folder: no lights
+    dark.mkdir(parents=True)
+    for k, image in enumerate(obj.images):
+        cv2.imwrite(str(dark / f"L{k:02d}.png"), np.rint(image[..., ::-1] * 65535).astype(np.uint16))
+    write_normal_png(dark / "gt_normal.png", obj.normal_gt, 16, mask=obj.mask)
+    with pytest.raises(RuntimeError, match="no light directions"):
+        evaluate_runs([dark.parent], [("least squares", "woodham")], [4])

@@ -199,21 +199,22 @@ def _read_matrix(path: Path, num_rows: int) -> np.ndarray:
 
 def _rendered_lights(path: Path, files: Sequence[Path]) -> tuple[np.ndarray, np.ndarray] | None:
     """Calibrated (directions [K, 3], intensities [K, 3]) from a ``geoprior render`` ``scene.json`` when each of
-    ``files`` was lit by one directional light (intensity times colour, per channel); None otherwise: point,
-    environment or mixed lighting has no single direction per image."""
+    ``files`` was lit by one directional light (intensity times colour, per channel); None otherwise (point,
+    environment or mixed lighting has no single direction per image) and for a file that is not such a record."""
     try:
-        record = json.loads(path.read_text())
-        by_file = {image["file"]: image["lights"] for image in record["images"]}
+        by_file = {image["file"]: image["lights"] for image in json.loads(path.read_text())["images"]}
         lights = [by_file[f.name] for f in files]
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{path}: not a readable geoprior render scene description ({err})") from err
-    if not all(len(image) == 1 and image[0].get("type") == "directional" for image in lights):
+        if not all(len(image) == 1 and image[0]["type"] == "directional" for image in lights):
+            return None
+        dirs = np.array([image[0]["direction"] for image in lights], dtype=np.float64)
+        intensities = np.array([np.multiply(image[0]["intensity"], image[0]["colour"]) for image in lights],
+                               dtype=np.float64)
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as err:
+        _logger.debug("%s: no calibrated lights in it (%s)", path, err)
         return None
-    dirs = np.array([image[0]["direction"] for image in lights], dtype=np.float64)
-    intensities = np.array([np.multiply(image[0]["intensity"], image[0]["colour"]) for image in lights])
     if dirs.shape != (len(files), 3) or intensities.shape != (len(files), 3) or not (
             np.isfinite(dirs).all() and np.isfinite(intensities).all()):
-        raise ValueError(f"{path}: directional lights must have a finite 3-vector direction and colour")
+        return None
     return dirs.astype(np.float32), intensities.astype(np.float32)
 
 

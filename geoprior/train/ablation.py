@@ -10,6 +10,9 @@ chunks of ``HELD_OUT_PIXEL_SAMPLES`` (one chunk per 64² scene) whatever a sidec
 A scene's mask is its mask file *and* its valid GT normals, for the model's input and for the error alike, as in
 training: rendered scenes may have soft (blurred) mask files whose halo lies on the background, where no GT
 normal exists (scored as is, those pixels were about half the error).
+``--run LABEL=woodham`` adds calibrated least squares on the same pixels and image subsets (it is given the true
+lights, so every scene needs them: ``light_directions.txt``, or a render lit by one directional light per image;
+it has no cell below K = 3).
 """
 from __future__ import annotations
 
@@ -33,10 +36,12 @@ from geoprior.io.datasets import PSObject, read_object
 from .loop import CHECKPOINT_FORMAT, TrainConfig, _load_model_state, load_init
 from .tasks import get_task
 
-__all__ = ["HELD_OUT_PIXEL_SAMPLES", "evaluate_runs", "format_table", "load_run", "main"]
+__all__ = ["HELD_OUT_PIXEL_SAMPLES", "WOODHAM", "evaluate_runs", "format_table", "load_run", "main"]
 
 #: The decoder chunk of the held-out protocol, for every run alike (the official default).
 HELD_OUT_PIXEL_SAMPLES = 10000
+#: The RUN_DIR that names calibrated least squares instead of a trained run.
+WOODHAM = "woodham"
 
 
 def load_run(run_dir: str | Path) -> tuple[nn.Module, TrainConfig, str]:
@@ -102,18 +107,22 @@ def evaluate_runs(tests: Sequence[str | Path], runs: Sequence[tuple[str, str | P
     objects = {str(t): [_object_with_gt_mask(read_object(f)) for f in find_objects(t)] for t in tests}
     out: dict[str, Any] = {"ks": list(ks), "tests": {t: len(o) for t, o in objects.items()}, "runs": {}}
     for label, run_dir in runs:
-        try:
-            model, cfg, note = load_run(run_dir)
-        except FileNotFoundError as err:
-            out["runs"][label] = {"note": f"not available ({err})", "by_test": {}, "mean": {}}
-            continue
-        size = cfg.image_size or 64
-        predictor = Predictor(model, max_res=size, tile_size=size, pixel_samples=HELD_OUT_PIXEL_SAMPLES)
+        method, predictor, run_ks = "woodham", None, [k for k in ks if k >= 3]
+        note = "calibrated least squares (Woodham), given the true lights"
+        if str(run_dir) != WOODHAM:
+            try:
+                model, cfg, note = load_run(run_dir)
+            except FileNotFoundError as err:
+                out["runs"][label] = {"note": f"not available ({err})", "by_test": {}, "mean": {}}
+                continue
+            size = cfg.image_size or 64
+            method, run_ks = "geounips", list(ks)
+            predictor = Predictor(model, max_res=size, tile_size=size, pixel_samples=HELD_OUT_PIXEL_SAMPLES)
         by_test: dict[str, dict[str, float]] = {}
         pooled: dict[str, list[float]] = {}
         for test, scenes in objects.items():
-            records = [evaluate_object(obj, "geounips", predictor=predictor, k=k, seed=seed)
-                       for obj in scenes for k in ks]
+            records = [evaluate_object(obj, method, predictor=predictor, k=k, seed=seed)
+                       for obj in scenes for k in run_ks]
             failed = [r for r in records if not r.ok]
             if failed:
                 raise RuntimeError(f"{label}: {failed[0].name}: {failed[0].error}")
@@ -150,7 +159,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m geoprior.train.ablation", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--test", action="append", required=True, metavar="DIR", help="held-out scene folder")
-    parser.add_argument("--run", action="append", required=True, metavar="LABEL=RUN_DIR")
+    parser.add_argument("--run", action="append", required=True, metavar="LABEL=RUN_DIR",
+                        help=f"a trained run, shipped weights (.safetensors with sidecar) or '{WOODHAM}'")
     parser.add_argument("--k", default="1,2,4,8,16", help="comma-separated K values (default 1,2,4,8,16)")
     parser.add_argument("--seed", type=int, default=0, help="image-subset seed")
     parser.add_argument("--threads", type=int, default=None)
