@@ -244,3 +244,31 @@ def test_resume_drops_records_past_the_checkpoint_and_checks_settings(finished_r
     with preserved_global_state():
         result = train(tiny_config(data_root, run, resume=True))  # checkpoint at the last step: nothing to do
     assert result.step == 4 and result.history == [] and metrics.read_text() == logged
+
+
+def test_continuing_a_finished_run_keeps_its_weights_and_records_the_new_settings(
+        finished_run, data_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    from geoprior.train import loop
+    from geoprior.train.ablation import load_run
+
+    run = tmp_path / "copy"
+    shutil.copytree(finished_run.run_dir, run)
+    step4 = (run / "model.safetensors").read_bytes()
+
+    def killed(_run) -> None:
+        raise KeyboardInterrupt  # the continuation is stopped before its first new step
+
+    monkeypatch.setattr(loop, "_run_steps", killed)
+    with preserved_global_state(), pytest.raises(KeyboardInterrupt):
+        train(tiny_config(data_root, run, resume=True, steps=6))
+    assert not (run / "model.safetensors").exists()  # nothing stale for a reader of the run to take as final
+    assert (run / "model_step4.safetensors").read_bytes() == step4
+    assert json.loads((run / "config.json").read_text())["steps"] == 6
+    assert load_run(run)[2] == "step 4 of 6"  # read from the checkpoint, as an unfinished run
+    monkeypatch.undo()
+    with preserved_global_state():
+        result = train(tiny_config(data_root, run, resume=True, steps=6))
+    assert result.step == 6 and (run / "model_step4.safetensors").read_bytes() == step4
+    assert (run / "model.safetensors").read_bytes() != step4 and load_run(run)[2] == "final"

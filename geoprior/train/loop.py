@@ -12,7 +12,8 @@ restarted with ``resume=True`` therefore logs the same losses as an uninterrupte
 
 Files in ``out``: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step: ``step``, ``loss``, ...),
 ``checkpoints/last.pt`` (written atomically every ``ckpt_every`` steps and at the end) and ``model.safetensors``
-(full weights, official key names, at the end).
+(full weights, official key names, at the end; a finished run continued to more steps renames it
+``model_step{N}.safetensors`` first).
 """
 from __future__ import annotations
 
@@ -632,18 +633,30 @@ def _start(run: _Run) -> None:
     """A fresh run: ``config.json`` and an empty ``metrics.jsonl`` (rank 0), per-rank dropout streams."""
     if run.proc.is_main:
         run.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(run.run_dir / "config.json", json.dumps(dataclasses.asdict(run.cfg), indent=2) + "\n",
-                          overwrite=True)
+        _write_config(run)
         atomic_write_text(run.metrics_path, "", overwrite=True)
     _seed_all(derive_seed(run.cfg.seed, 1, run.proc.rank))
 
 
 def _resume(run: _Run) -> None:
-    """Continue from the checkpoint: state, position and RNGs; ``metrics.jsonl`` cut back to the checkpoint's step."""
+    """Continue from the checkpoint: state, position and RNGs; ``metrics.jsonl`` cut back to the checkpoint's step;
+    ``config.json`` rewritten with the settings resumed with. A finished run continued to more steps keeps its
+    final weights as ``model_step{N}.safetensors``, so ``model.safetensors`` is never older than the checkpoint."""
     run.step, run.log_sum, run.log_count = _load_training_checkpoint(run)
     if run.proc.is_main:
         _truncate_metrics(run.metrics_path, run.step)
+        final = run.run_dir / "model.safetensors"
+        if run.step < run.total_steps and final.is_file():
+            kept = final.replace(final.with_name(f"model_step{run.step}.safetensors"))
+            _logger.info("continuing a finished run to step %d: its weights of step %d are kept as %s",
+                         run.total_steps, run.step, kept.name)
+        _write_config(run)
         _logger.info("resumed %s at step %d", run.run_dir, run.step)
+
+
+def _write_config(run: _Run) -> None:
+    atomic_write_text(run.run_dir / "config.json", json.dumps(dataclasses.asdict(run.cfg), indent=2) + "\n",
+                      overwrite=True)
 
 
 def _should_validate(run: _Run) -> bool:
