@@ -7,6 +7,9 @@
 # Stages: render, pretrain, light, random, prior, eval, ship; "train" runs (pretrain, then prior) beside light and random,
 # three single-threaded processes at once; the default is: render train eval ("ship" copies the pretrained-prior
 # model into geoprior/weights/ only when the table shows it beats every other row at every K).
+# After STEPS=1600 of light, random and prior: "capture" renders capture-like scenes (one object, directional/point
+# lights), "capture_prior" continues the prior run on them beside the first data (to CAPTURE_STEPS, in a copy), and
+# "eval_capture" scores every run and calibrated least squares on the capture-like held-out scenes.
 #
 # Every stage is resumable: rerunning the same command skips complete scenes and continues each training run from
 # its last checkpoint (a finished run only rewrites its final files; a larger STEPS continues it further). Outputs
@@ -20,6 +23,7 @@ PY=${PY:-python}
 RUNS=${RUNS:-demo_runs}
 STEPS=${STEPS:-800}
 PRE_STEPS=${PRE_STEPS:-3000}
+CAPTURE_STEPS=${CAPTURE_STEPS:-2400}
 THREADS=${THREADS:-1}
 TRAIN_SCENES=${TRAIN_SCENES:-128}
 TEST_SCENES=${TEST_SCENES:-20}
@@ -41,7 +45,22 @@ render() {  # 2 x TRAIN_SCENES training scenes (perspective seed 0, orthographic
   wait %1
 }
 
+capture() {  # like a capture in a dark room: one object, one directional or point light per image (the held-out
+  # test_dir_ortho: directional only, so least squares can be given its lights)
+  local common=(--size 64 --spp 16 --variant scalar_rgb --sensor --max-objects 1)
+  local dark=(--lighting directional,point "${common[@]}")
+  $RUN render "$RUNS/data/train_cap_persp" --scenes "$TRAIN_SCENES" --seed 2 --images 8 "${dark[@]}" &
+  $RUN render "$RUNS/data/train_cap_ortho" --scenes "$TRAIN_SCENES" --seed 3 --images 8 --orthographic "${dark[@]}"
+  wait %1
+  $RUN render "$RUNS/data/test_cap_persp" --scenes "$TEST_SCENES" --seed 1002 --images 16 "${dark[@]}" &
+  $RUN render "$RUNS/data/test_cap_ortho" --scenes "$TEST_SCENES" --seed 1003 --images 16 --orthographic "${dark[@]}"
+  wait %1
+  $RUN render "$RUNS/data/test_dir_ortho" --scenes "$TEST_SCENES" --seed 1004 --images 16 --orthographic \
+    --lighting directional "${common[@]}"
+}
+
 DATA=(--data "$RUNS/data/train_persp" --data "$RUNS/data/train_ortho")
+CAPTURE_DATA=(--data "$RUNS/data/train_cap_persp" --data "$RUNS/data/train_cap_ortho")
 # One PS budget for all three ablations (same data, steps, batch, pixels, schedule, seed).
 PS=(--steps "$STEPS" --batch-size 4 --image-size 64 --pixel-samples 512 --lr 4e-4 --decay-every 8 --lr-decay 0.8
     --warmup-epochs 1 --num-images 1-8 --val-every 250 --ckpt-every 50 --max-val-scenes 8 --workers 0
@@ -61,6 +80,14 @@ prior() {  # the pretrained backbone, frozen; the geometry projector starts from
     --init-projector "${PS[@]}"
 }
 
+capture_prior() {  # the finished prior run, continued in a copy on twice the scenes: decaying every 4 epochs, not 8,
+  # keeps its learning rate per step (the copy's earlier final weights are kept as model_step{N}.safetensors)
+  [ -f "$RUNS/dual_prior/model.safetensors" ] || { echo "capture_prior: run prior to its end first" >&2; return 1; }
+  [ -d "$RUNS/dual_prior_capture" ] || cp -r "$RUNS/dual_prior" "$RUNS/dual_prior_capture"
+  $RUN train "${DATA[@]}" "${CAPTURE_DATA[@]}" --preset demo --out "$RUNS/dual_prior_capture" \
+    --init "$RUNS/pretrain/backbone.safetensors" --init-projector "${PS[@]}" --steps "$CAPTURE_STEPS" --decay-every 4
+}
+
 train() {  # three processes side by side: (pretrain, then prior), light, random
   local pids=() status=0
   (pretrain && prior) > "$RUNS/logs/pretrain_prior.log" 2>&1 & pids+=($!)
@@ -76,6 +103,16 @@ eval() {  # Table 4 in miniature -> $RUNS/table4.md (and .json)
     --run "dual, pretrained frozen prior=$RUNS/dual_prior" \
     --run "shipped demo model today=$REPO/geoprior/weights/demo.safetensors" --k 1,2,4,8,16 \
     --threads "$THREADS" --out "$RUNS/table4"
+}
+
+eval_capture() {  # the runs and least squares on the capture-like held-out scenes -> $RUNS/table_capture.md (.json)
+  local d="$RUNS/data"
+  nice -n 19 $PY -m geoprior.train.ablation --test "$d/test_cap_persp" --test "$d/test_cap_ortho" --test "$d/test_dir_ortho" \
+    --run "light only=$RUNS/light_only" --run "dual, random frozen prior=$RUNS/dual_random" \
+    --run "dual, pretrained frozen prior=$RUNS/dual_prior" --run "the same + capture-like data=$RUNS/dual_prior_capture" \
+    --k 1,2,4,8,16 --threads "$THREADS" --out "$RUNS/table_capture"
+  nice -n 19 $PY -m geoprior.train.ablation --test "$d/test_dir_ortho" --run "least squares (calibrated)=woodham" \
+    --k 1,2,4,8,16 --threads "$THREADS" --out "$RUNS/table_capture_woodham"
 }
 
 ship() {  # copy dual_prior into geoprior/weights/ only if the table says it is best (else say why and stop)
@@ -108,8 +145,9 @@ PYEOF
 
 for stage in "${stages[@]}"; do
   case "$stage" in
-    render|pretrain|light|random|prior|train|eval|ship) echo "[$(date -u +%H:%M:%S)] stage $stage"; "$stage" ;;
-    *) echo "unknown stage $stage (render pretrain light random prior train eval ship)" >&2; exit 2 ;;
+    render|pretrain|light|random|prior|train|eval|ship|capture|capture_prior|eval_capture) echo "[$(date -u +%H:%M:%S)] stage $stage"; "$stage" ;;
+    *) echo "unknown stage $stage (render pretrain light random prior train eval ship capture capture_prior" \
+            "eval_capture)" >&2; exit 2 ;;
   esac
 done
 echo "[$(date -u +%H:%M:%S)] done: ${stages[*]}"

@@ -1,5 +1,5 @@
 """examples/finetune.py runs end to end (tiny settings) and its validation error falls; the demo-model recipe
-(examples/demo_recipe.sh) runs every stage but ``ship`` on a tiny budget and writes its table."""
+(examples/demo_recipe.sh) runs every stage but ``ship`` on a tiny budget and writes its tables."""
 import json
 import os
 import re
@@ -31,9 +31,10 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     pytest.importorskip("mitsuba", reason="the recipe renders its data with mitsuba (pip install mitsuba)")
     runs = tmp_path / "runs"
     env = dict(os.environ, PY=sys.executable, RUNS=str(runs), TRAIN_SCENES="2", TEST_SCENES="1", STEPS="2",
-               PRE_STEPS="2")
-    stages = ["render", "pretrain", "prior", "light", "random", "eval"]  # not "ship": it writes geoprior/weights
-    log = subprocess.run(["bash", str(RECIPE), *stages], env=env, capture_output=True, text=True, timeout=900)
+               PRE_STEPS="2", CAPTURE_STEPS="3")
+    stages = ["render", "pretrain", "prior", "light", "random", "eval",  # not "ship": it writes geoprior/weights
+              "capture", "capture_prior", "eval_capture"]
+    log = subprocess.run(["bash", str(RECIPE), *stages], env=env, capture_output=True, text=True, timeout=1800)
     assert log.returncode == 0, log.stdout[-2000:] + log.stderr[-2000:]
     assert (runs / "pretrain" / "backbone.safetensors").is_file()
     prior_config = json.loads((runs / "dual_prior" / "config.json").read_text())
@@ -44,3 +45,16 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     rows = table["runs"]
     assert len(rows) == 4 and all(row["note"] == "final" or row["note"].startswith("shipped") for row in rows.values())
     assert all(0 < mae < 180 for row in rows.values() for mae in row["mean"].values())
+    capture = runs / "dual_prior_capture"  # the prior run's copy, continued from step 2 to 3 on four folders
+    config = json.loads((capture / "config.json").read_text())
+    assert config["steps"] == 3 and config["decay_every_epochs"] == 4 and len(config["data"]) == 4
+    assert (capture / "model_step2.safetensors").read_bytes() == (runs / "dual_prior" / "model.safetensors").read_bytes()
+    assert (capture / "model.safetensors").read_bytes() != (capture / "model_step2.safetensors").read_bytes()
+    lights = [json.loads(p.read_text())["lights"] for p in (runs / "data").glob("*_cap_*/*/scene.json")]
+    assert len(lights) == 2 * 2 + 2 * 1 and {l["type"] for scene in lights for image in scene for l in image} <= {
+        "directional", "point"}
+    table = json.loads((runs / "table_capture.json").read_text())
+    assert len(table["tests"]) == 3 and len(table["runs"]) == 4
+    assert all(row["note"] == "final" for row in table["runs"].values())
+    woodham = json.loads((runs / "table_capture_woodham.json").read_text())["runs"]["least squares (calibrated)"]
+    assert set(woodham["mean"]) == {"K=4", "K=8", "K=16"}  # the scene has 16 images; K = 16 uses all of them
