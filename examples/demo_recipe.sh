@@ -34,29 +34,27 @@ mkdir -p "$RUNS/logs"
 stages=("$@")
 [ ${#stages[@]} -eq 0 ] && stages=(render train eval)
 
-render() {  # 2 x TRAIN_SCENES training scenes (perspective seed 0, orthographic seed 1) + held-out seeds 1000/1001;
-  # the two cameras render side by side (two single-threaded Mitsuba processes), training data first
-  local common=(--size 64 --spp 16 --variant scalar_rgb --sensor)
-  $RUN render "$RUNS/data/train_persp" --scenes "$TRAIN_SCENES" --seed 0 --images 8 "${common[@]}" &
-  $RUN render "$RUNS/data/train_ortho" --scenes "$TRAIN_SCENES" --seed 1 --images 8 --orthographic "${common[@]}"
+render_pairs() {  # NAME TRAIN_SEED TEST_SEED ARGS...: train_NAME{persp,ortho} (seeds TRAIN_SEED, +1; 8 images), then
+  # test_NAME{persp,ortho} (TEST_SEED, +1; 16 images); each pair side by side (two single-threaded Mitsuba processes)
+  local name=$1 train=$2 test=$3
+  shift 3
+  $RUN render "$RUNS/data/train_${name}persp" --scenes "$TRAIN_SCENES" --seed "$train" --images 8 "$@" &
+  $RUN render "$RUNS/data/train_${name}ortho" --scenes "$TRAIN_SCENES" --seed $((train + 1)) --images 8 --orthographic "$@"
   wait %1
-  $RUN render "$RUNS/data/test_persp" --scenes "$TEST_SCENES" --seed 1000 --images 16 "${common[@]}" &
-  $RUN render "$RUNS/data/test_ortho" --scenes "$TEST_SCENES" --seed 1001 --images 16 --orthographic "${common[@]}"
+  $RUN render "$RUNS/data/test_${name}persp" --scenes "$TEST_SCENES" --seed "$test" --images 16 "$@" &
+  $RUN render "$RUNS/data/test_${name}ortho" --scenes "$TEST_SCENES" --seed $((test + 1)) --images 16 --orthographic "$@"
   wait %1
 }
 
-capture() {  # like a capture in a dark room: one object, one directional or point light per image (the held-out
-  # test_dir_ortho: directional only, so least squares can be given its lights)
-  local common=(--size 64 --spp 16 --variant scalar_rgb --sensor --max-objects 1)
-  local dark=(--lighting directional,point "${common[@]}")
-  $RUN render "$RUNS/data/train_cap_persp" --scenes "$TRAIN_SCENES" --seed 2 --images 8 "${dark[@]}" &
-  $RUN render "$RUNS/data/train_cap_ortho" --scenes "$TRAIN_SCENES" --seed 3 --images 8 --orthographic "${dark[@]}"
-  wait %1
-  $RUN render "$RUNS/data/test_cap_persp" --scenes "$TEST_SCENES" --seed 1002 --images 16 "${dark[@]}" &
-  $RUN render "$RUNS/data/test_cap_ortho" --scenes "$TEST_SCENES" --seed 1003 --images 16 --orthographic "${dark[@]}"
-  wait %1
+COMMON=(--size 64 --spp 16 --variant scalar_rgb --sensor)
+# 2 x TRAIN_SCENES training scenes (perspective seed 0, orthographic seed 1) + held-out seeds 1000/1001
+render() { render_pairs "" 0 1000 "${COMMON[@]}"; }
+
+capture() {  # like a capture in a dark room: one object, one directional or point light per image (seeds 2/3, held
+  # out 1002/1003), and held-out test_dir_ortho (seed 1004): directional only, so least squares can be given its lights
+  render_pairs cap_ 2 1002 --lighting directional,point --max-objects 1 "${COMMON[@]}"
   $RUN render "$RUNS/data/test_dir_ortho" --scenes "$TEST_SCENES" --seed 1004 --images 16 --orthographic \
-    --lighting directional "${common[@]}"
+    --lighting directional --max-objects 1 "${COMMON[@]}"
 }
 
 DATA=(--data "$RUNS/data/train_persp" --data "$RUNS/data/train_ortho")
