@@ -107,9 +107,10 @@ def evaluate_runs(tests: Sequence[str | Path], runs: Sequence[tuple[str, str | P
     objects = {str(t): [_object_with_gt_mask(read_object(f)) for f in find_objects(t)] for t in tests}
     out: dict[str, Any] = {"ks": list(ks), "tests": {t: len(o) for t, o in objects.items()}, "runs": {}}
     for label, run_dir in runs:
-        method, predictor, run_ks = "woodham", None, [k for k in ks if k >= 3]
-        note = "calibrated least squares (Woodham), given the true lights"
-        if str(run_dir) != WOODHAM:
+        if str(run_dir) == WOODHAM:  # least squares needs three lights: no cell below K = 3
+            method, predictor, run_ks = "woodham", None, [k for k in ks if k >= 3]
+            note = "calibrated least squares (Woodham), given the true lights"
+        else:
             try:
                 model, cfg, note = load_run(run_dir)
             except FileNotFoundError as err:
