@@ -56,6 +56,7 @@ from geoprior.models import GeoUniPS, infer_preset, list_presets, match_presets
 from geoprior.models.pretrained import closest_preset, problem_summary, read_geounips_state_dict
 from geoprior.precision import PRECISIONS
 from geoprior.predict import Predictor
+from geoprior.refine import MIN_REFINE_IMAGES
 
 __all__ = ["build_parser", "default_checkpoint", "load_model", "main"]
 
@@ -220,7 +221,8 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
     return {"seed": args.seed, "max_images": args.max_images, "protocol": args.protocol,
             "max_res": predictor.max_res, "tile_size": predictor.tile_size, "dtype": args.dtype,
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
-            "precision": predictor.precision.name, "surface": _surface_settings(args), **source}
+            "precision": predictor.precision.name, "surface": _surface_settings(args),
+            "refine_shading": args.refine_shading, **source}
 
 
 def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -270,7 +272,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         replace = True  # ours, with a file missing: redo it
     obj = read_object(folder)
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
-                        protocol=args.protocol)
+                        protocol=args.protocol, refine_shading=args.refine_shading)
     with staging_folder(dest) as tmp:
         written = [write_normal_png(tmp / "normal.png", result.normals, 8, mask=result.mask).name]
         if "png16" in args.format:
@@ -307,6 +309,10 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "pixel_samples": predictor.pixel_samples,
             **source,
             "settings": settings,
+            "shading_refinement": {"depth_scale": result.refinement.depth_scale,
+                                   "inlier_fraction": round(result.refinement.inlier_fraction, 4),
+                                   "highlight_error_deg": result.refinement.highlight_error_deg}
+            if result.refinement else None,
             "surface": {k: surface_record[k] for k in ("method", "iterations", "energy", "time_s")}
             if surface_record else None,
             "outputs": written + ["result.json"],
@@ -364,6 +370,9 @@ def _start_processes(args: argparse.Namespace) -> Process:
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
+    if args.refine_shading and args.max_images is not None and args.max_images < MIN_REFINE_IMAGES:
+        raise CLIError(f"--refine-shading needs at least {MIN_REFINE_IMAGES} images, got --max-images "
+                       f"{args.max_images}")
     objects = find_objects(args.input)
     out = _prepare_output(Path(args.output))
     if "exr" in args.format:
@@ -670,6 +679,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="redo and replace existing OUTPUT/<object>/ folders (default: keep complete ones of the "
                         "same settings, so a rerun resumes)")
+    p.add_argument("--refine-shading", action="store_true",
+                   help="refine the network's normals with the images' shading, with no light information (6+ "
+                        "images; for one distant light per image, as in a dark room: it hurts under room or "
+                        "environment lighting; see docs/demo_model.md)")
     p.add_argument("--surface", action="store_true",
                    help="also integrate each normal map: depth.npy/.exr/.png, mesh.ply, preview.png, surface.json")
     from geoprior.surface.cli import add_surface_options

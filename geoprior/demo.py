@@ -3,14 +3,16 @@
 Renders an analytic scene (:mod:`geoprior.synthetic`: a textured, glossy blob under 16 known lights),
 writes it as a DiLiGenT object, recovers normals with Woodham's calibrated least squares and with
 GeoUniPS (the shipped demo weights, or ``--checkpoint``), with all 16 images and with a single one (where
-only a prior can help: least squares needs three lights), and writes normal maps, error maps, one picture
-(``summary.png``: a row for K = 16, a row for K = 1) plus ``results.json``.
+only a prior can help: least squares needs three lights), then refines GeoUniPS's K = 16 normals with the
+images' shading (:mod:`geoprior.refine`, still with no light information), and writes normal maps, error maps,
+one picture (``summary.png``: a row for K = 16, a row for K = 1) plus ``results.json``.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -71,6 +73,7 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
     from .io import read_object, write_error_map, write_normal_png, write_tiled_preview
     from .io.atomic import atomic_write, atomic_write_text
     from .predict import Predictor, select_images
+    from .refine import MIN_REFINE_IMAGES, refine_with_shading
     from .synthetic import render_blob, write_diligent
 
     out = Path(out)
@@ -84,6 +87,7 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
     results: dict = {"scene": {"size": size, "lights": 16, "seed": seed}, "ks": list(DEMO_KS), "methods": {}}
     gt_panel = _panel(_normal_bgr(scene.normals, scene.mask), "ground truth", 192)
     methods: list[tuple[str, Predictor | None]] = [("woodham", None)]
+    labels = {"woodham": "Woodham (calib.)", "geounips": "GeoUniPS (uncalib.)", "geounips+shading": "GeoUniPS+shading"}
     ckpt = checkpoint or default_checkpoint()
     if ckpt is not None:
         model, _ = load_model(ckpt)
@@ -91,6 +95,7 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
         no_sidecar = not Path(ckpt).with_suffix(".json").is_file()  # then run at the scene's own size
         methods.append(("geounips", Predictor(model, max_res=size if no_sidecar else None,
                                               tile_size=size if no_sidecar else None)))
+        methods.append(("geounips+shading", None))  # refines the GeoUniPS run just before it
     else:
         print("no GeoUniPS weights found (no --checkpoint, no shipped demo model): running Woodham only",
               file=sys.stderr)
@@ -99,23 +104,34 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
         first = int(select_images(obj.num_images, None if k == 16 else k, seed)[0])  # the run's first image
         row = [_panel(cv2.cvtColor((np.clip(obj.images[first], 0, 1) * 255).astype(np.uint8), cv2.COLOR_RGB2BGR),
                       f"input 1 of K={k}", 192), gt_panel]
+        network = None  # the GeoUniPS run of this K, which "geounips+shading" refines
         for name, predictor in methods:
-            label = "Woodham (calib.)" if name == "woodham" else "GeoUniPS (uncalib.)"
+            label = labels[name]
             entry = results["methods"].setdefault(name, {"calibrated": name == "woodham", "by_k": {}})
-            if name == "woodham" and k < 3:  # least squares needs three lights
+            needs = 3 if name == "woodham" else MIN_REFINE_IMAGES if name == "geounips+shading" else 1
+            if k < needs:  # least squares needs three lights, the shading fit six images
                 entry["by_k"][f"K={k}"] = None
-                row += [_blank(f"{label} K={k}", 192), _blank("needs 3+ lights", 192)]
+                row += [_blank(f"{label} K={k}", 192), _blank(f"needs {needs}+ images", 192)]
                 continue
-            result = run_object(obj, name, predictor=predictor, k=None if k == 16 else k, seed=seed)
-            normals = result.normals
+            if name == "geounips+shading":
+                assert network is not None, "geounips+shading follows geounips in the method list"
+                start = time.perf_counter()
+                refined = refine_with_shading(obj.images[network.indices], scene.mask & network.mask, network.normals)
+                normals, elapsed = refined.normals, network.time_s + time.perf_counter() - start
+                entry["by_k"][f"K={k}"] = {"depth_scale": refined.depth_scale}
+            else:
+                result = run_object(obj, name, predictor=predictor, k=None if k == 16 else k, seed=seed)
+                normals, elapsed = result.normals, result.time_s
+                network = result if name == "geounips" else network
             err = angular_error_map(normals, scene.normals, scene.mask)
             mae = float(mean_angular_error(normals, scene.normals, scene.mask))
             suffix = "" if k == 16 else f"_k{k}"
-            write_normal_png(out / f"{name}{suffix}_normal.png", normals, mask=scene.mask, overwrite=True)
-            write_error_map(out / f"{name}{suffix}_error30.png", err, 30.0, mask=scene.mask, overwrite=True)
-            entry["by_k"][f"K={k}"] = {"mae_deg": mae, "time_s": float(result.time_s)}
+            stem = name.replace("+", "_")
+            write_normal_png(out / f"{stem}{suffix}_normal.png", normals, mask=scene.mask, overwrite=True)
+            write_error_map(out / f"{stem}{suffix}_error30.png", err, 30.0, mask=scene.mask, overwrite=True)
+            entry["by_k"].setdefault(f"K={k}", {}).update(mae_deg=mae, time_s=float(elapsed))
             if k == 16:
-                entry.update(mae_deg=mae, time_s=float(result.time_s))
+                entry.update(mae_deg=mae, time_s=float(elapsed))
             row += [_panel(_normal_bgr(normals, scene.mask), f"{label} K={k}", 192),
                     _panel(_error_bgr(err, scene.mask), f"error {mae:.1f} deg (0-30)", 192)]
         rows.append(np.concatenate(row, axis=1))
@@ -141,7 +157,7 @@ def _run(args: argparse.Namespace) -> int:
     print("\n| method | " + " | ".join(f"MAE K={k} (deg)" for k in ks) + " | time K=16 (s) |")
     print("|---|" + "---|" * (len(ks) + 1))
     for name, r in results["methods"].items():
-        cells = [f"{c['mae_deg']:.2f}" if c else "n/a (needs 3+ lights)" for c in (r["by_k"][f"K={k}"] for k in ks)]
+        cells = [f"{c['mae_deg']:.2f}" if c else "n/a (too few images)" for c in (r["by_k"][f"K={k}"] for k in ks)]
         print(f"| {name}{' (calibrated)' if r['calibrated'] else ''} | " + " | ".join(cells)
               + f" | {r['time_s']:.2f} |")
     print(f"\nwrote {args.out}/summary.png (rows K=16 and K=1: input, ground truth, normal and error maps) "

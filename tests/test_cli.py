@@ -340,3 +340,31 @@ def test_failed_object_leaves_nothing_half_written(tmp_path: Path, capsys: pytes
     assert status == 1
     assert [p.name for p in out.iterdir()] == ["sphere"]
     assert {p.name: p.read_bytes() for p in (out / "sphere").iterdir()} == before
+
+
+# --------------------------------------------------------------------------------------------- shading refinement
+
+
+def test_predict_refine_shading_sharpens_the_shipped_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The demo blob: the shading refinement (which takes no lights) brings the shipped model's error down."""
+    from geoprior.synthetic import render_blob, write_diligent
+
+    folder = write_diligent(render_blob(size=48, num_lights=16, seed=1), tmp_path / "blobPNG")  # lights for Woodham
+    maes = {}
+    for flag in ([], ["--refine-shading"]):
+        out = tmp_path / f"out{len(flag)}"
+        status, _, stderr = run_cli(capsys, "predict", folder, "-o", out, *flag)
+        assert status == 0, stderr
+        record = json.loads((out / "blobPNG" / "result.json").read_text())
+        assert record["settings"]["refine_shading"] is bool(flag)
+        maes[bool(flag)] = record["mae_deg"]
+    assert record["shading_refinement"]["depth_scale"] > 1.0  # the highlights undid some flattening
+    assert maes[True] < 8.0 < maes[False]  # measured 5.79 against 12.81
+
+
+def test_predict_refine_shading_needs_six_images(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    obj = write_sphere_object(tmp_path / "sphere.data", num_images=6)
+    status, _, stderr = run_cli(capsys, "predict", obj, "-o", tmp_path / "out", "--refine-shading",
+                                "--max-images", "4", *FAST, "--random-weights")
+    assert status == 1 and "at least 6 images" in stderr
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -22,15 +22,20 @@ def test_demo_writes_pictures_and_results(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "-o", str(out), "--size", "48"]) == 0
     results = json.loads((out / "results.json").read_text())
-    assert set(results["methods"]) == {"woodham", "geounips"}
+    assert set(results["methods"]) == {"woodham", "geounips", "geounips+shading"}
     assert results["checkpoint"].endswith("demo.safetensors")
     assert results["methods"]["woodham"]["mae_deg"] < 10  # calibrated least squares on a glossy blob: 3.7 measured
     # GeoUniPS, the shipped demo weights as their sidecar says (one tile, decoder chunks of 1024), 48² scene:
     # measured 11.12 (seed 0), 12.81 (1), 9.93 (2) deg; band = that range widened by its width on each side. Random
     # weights score ~80, 512² defaults fail the band only in time, a lost preset fails to load.
     assert 7.0 <= results["methods"]["geounips"]["mae_deg"] <= 15.7
+    # the same K = 16 normals refined with the shading, no lights given: measured 5.09 (seed 0), 5.79 (1), 5.52 (2)
+    # deg at 48²; the bar is 8 deg, and the network alone is above it
+    shading = results["methods"]["geounips+shading"]
+    assert not shading["calibrated"] and shading["mae_deg"] <= 8.0 < results["methods"]["geounips"]["mae_deg"]
+    assert shading["by_k"]["K=1"] is None and shading["by_k"]["K=16"]["depth_scale"] > 1.0  # highlights unflatten
     summary = cv2.imread(str(out / "summary.png"))
-    assert summary is not None and summary.shape[1] == 6 * 192
+    assert summary is not None and summary.shape[1] == 8 * 192
     assert summary.shape[0] == 2 * (192 + 22)  # a row for K = 16 and a row for K = 1
     assert results["ks"] == [16, 1] and results["methods"]["woodham"]["by_k"]["K=1"] is None  # needs 3 lights
     by_k = results["methods"]["geounips"]["by_k"]
@@ -38,6 +43,7 @@ def test_demo_writes_pictures_and_results(tmp_path):
     sidecar = json.loads((Path(results["checkpoint"]).with_suffix(".json")).read_text())
     assert 0 < by_k["K=1"]["mae_deg"] < 180 and results["model"] == sidecar["what"]  # one line: what the model is
     assert cv2.imread(str(out / "geounips_k1_normal.png")) is not None
-    for name in ("inputs.png", "normal_gt.png", "woodham_normal.png", "woodham_error30.png", "geounips_normal.png"):
+    for name in ("inputs.png", "normal_gt.png", "woodham_normal.png", "woodham_error30.png", "geounips_normal.png",
+                 "geounips_shading_normal.png", "geounips_shading_error30.png"):
         assert cv2.imread(str(out / name)) is not None, name
     assert main(["demo", "-o", str(out), "--size", "48"]) == 1  # refuses to overwrite without --overwrite

@@ -23,6 +23,7 @@ from geoprior.eval.woodham import woodham
 from geoprior.io.datasets import PSObject, read_object
 from geoprior.io.images import IMAGE_EXTENSIONS
 from geoprior.predict import Prediction, Predictor, select_images
+from geoprior.refine import ShadingRefinement, refine_with_shading
 
 __all__ = [
     "ObjectRecord",
@@ -115,6 +116,7 @@ class ObjectResult:
     protocol: str | None
     time_s: float
     prediction: Prediction | None = None
+    refinement: ShadingRefinement | None = None
 
 
 def _protocol(obj: PSObject, protocol: ProtocolChoice) -> Literal["mask", "gt_valid"]:
@@ -126,16 +128,24 @@ def _protocol(obj: PSObject, protocol: ProtocolChoice) -> Literal["mask", "gt_va
 
 
 def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = None, k: int | None = None,
-               seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None) -> ObjectResult:
+               seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None,
+               refine_shading: bool = False) -> ObjectResult:
     """Run ``method`` on ``obj`` with K = ``k`` images (None: all) and score it if the object has GT.
-    ``prior``: the :class:`~geoprior.eval.priors.PriorBaseline` of the "vggt-depth" / "moge-normal" methods."""
+    ``prior``: the :class:`~geoprior.eval.priors.PriorBaseline` of the "vggt-depth" / "moge-normal" methods.
+    ``refine_shading``: refine GeoUniPS's normals with the images' shading (:func:`geoprior.refine.refine_with_shading`;
+    for one distant light per image)."""
     start = time.perf_counter()
-    prediction = None
+    prediction = refinement = None
+    if refine_shading and method != "geounips":
+        raise ValueError(f"refine_shading refines GeoUniPS normals, not {method!r}")
     if method == "geounips":
         if predictor is None:
             raise ValueError("method 'geounips' needs a Predictor")
         prediction = predictor.predict(native_images(obj), obj.mask, seed=seed, max_images=k)
         normals, mask, indices = prediction.normals, prediction.mask, prediction.indices
+        if refine_shading:
+            refinement = refine_with_shading(obj.images[indices], mask, normals)
+            normals = refinement.normals
     elif method == "woodham":
         if obj.light_dirs is None:
             raise ValueError(f"{obj.name}: no light directions (light_directions.txt); Woodham needs calibrated lights")
@@ -160,7 +170,8 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
             eval_mask = eval_mask & obj.mask
         mae = mean_angular_error(normals, obj.normal_gt, obj.mask, protocol=used)
         error = angular_error_map(normals, obj.normal_gt, eval_mask)
-    return ObjectResult(normals, mask, np.asarray(indices), mae, error, eval_mask, used, elapsed, prediction)
+    return ObjectResult(normals, mask, np.asarray(indices), mae, error, eval_mask, used, elapsed, prediction,
+                        refinement)
 
 
 # ----------------------------------------------------------------------------------------------- records
