@@ -11,7 +11,9 @@ on the analytic blob of ``geoprior demo`` rendered at 512², in two modes:
   (one per tile).
 
 Each is timed with one worker (torch on ``--threads``) and with ``--threads`` workers of one intra-op thread each
-(the Predictor's default on a CPU).
+(the Predictor's default on a CPU). With 6 images or more, a row ``+ shading`` follows each run: the same normals
+refined with the images' shading (:func:`geoprior.refine.refine_with_shading`, at full resolution); its time
+column is the refinement alone.
 
     python benchmarks/demo_fullres.py [--k 1,16] [--threads 2] [--checkpoint PATH]
 
@@ -28,6 +30,7 @@ import torch
 from geoprior.eval.metrics import mean_angular_error
 from geoprior.models import GeoUniPS
 from geoprior.predict import Predictor
+from geoprior.refine import MIN_REFINE_IMAGES, refine_with_shading
 from geoprior.synthetic import render_blob
 
 
@@ -62,6 +65,13 @@ def main() -> None:
                 print(f"| {k} | {mode} | {pred.working_size} | {pred.tiles} | {predictor.pixel_samples} | "
                       f"{pred.normals.shape[0]}×{pred.normals.shape[1]} | {workers} | {elapsed:.1f} | {mae:.2f} |",
                       flush=True)
+                if k >= MIN_REFINE_IMAGES:
+                    start = time.perf_counter()
+                    refined = refine_with_shading(scene.images[pred.indices], scene.mask & pred.mask, pred.normals)
+                    elapsed = time.perf_counter() - start
+                    mae = mean_angular_error(refined.normals, scene.normals, scene.mask)
+                    print(f"| {k} | + shading | {args.size} | - | - | {args.size}×{args.size} | - | {elapsed:.1f} | "
+                          f"{mae:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

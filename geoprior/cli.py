@@ -309,7 +309,9 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "pixel_samples": predictor.pixel_samples,
             **source,
             "settings": settings,
-            "shading_refinement": {"depth_scale": result.refinement.depth_scale,
+            "shading_refinement": {"applied": result.refinement.applied,
+                                   "change_deg": round(result.refinement.change_deg, 3),
+                                   "depth_scale": result.refinement.depth_scale,
                                    "inlier_fraction": round(result.refinement.inlier_fraction, 4),
                                    "highlight_error_deg": result.refinement.highlight_error_deg}
             if result.refinement else None,

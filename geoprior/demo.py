@@ -118,7 +118,7 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
                 start = time.perf_counter()
                 refined = refine_with_shading(obj.images[network.indices], scene.mask & network.mask, network.normals)
                 normals, elapsed = refined.normals, network.time_s + time.perf_counter() - start
-                entry["by_k"][f"K={k}"] = {"depth_scale": refined.depth_scale}
+                entry["by_k"][f"K={k}"] = {"applied": refined.applied, "depth_scale": refined.depth_scale}
             else:
                 result = run_object(obj, name, predictor=predictor, k=None if k == 16 else k, seed=seed)
                 normals, elapsed = result.normals, result.time_s

@@ -14,6 +14,9 @@ object has highlights, their positions do: a highlight of light l lies where the
 the viewer. ``depth_scale="highlights"`` picks the scale s that lines them up, and keeps s = 1 when the
 highlights disagree or there are none.
 
+When the refined normals end up far from the prior on average (``max_change_deg``), the fit has gone astray
+(lighting that is not one distant light per image, too few usable values) and the prior is returned unchanged.
+
 Normals are in the DiLiGenT frame: x right, y up, z toward the camera; the viewer is taken at +z (orthographic).
 """
 
@@ -40,7 +43,8 @@ class ShadingRefinement:
     lights [K, 3] light vectors (direction x intensity, up to one common factor), fitted [H, W] bool pixels
     fitted from the images, inlier_fraction: share of (pixel, image) values used, depth_scale: s applied
     (1.0: none), highlight_error_deg: mean angle between highlight normals and half vectors at s (None: no
-    highlights found)."""
+    highlights found), change_deg: mean angle between the refined normals and the prior, applied: False when
+    that exceeded ``max_change_deg`` and ``normals`` are the prior's."""
 
     normals: np.ndarray
     mask: np.ndarray
@@ -49,6 +53,8 @@ class ShadingRefinement:
     inlier_fraction: float
     depth_scale: float
     highlight_error_deg: float | None
+    change_deg: float
+    applied: bool
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -56,17 +62,22 @@ def _unit(x: np.ndarray) -> np.ndarray:
     return np.divide(x, norm, out=np.zeros_like(x), where=norm > 0)
 
 
+def _outer(x: np.ndarray) -> np.ndarray:
+    """Row-wise outer products: [N, 3] -> [N, 9]."""
+    return (x[:, :, None] * x[:, None, :]).reshape(len(x), 9)
+
+
 def _solve_lights(intensity: np.ndarray, weights: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Weighted least squares per image: L [3, K] from I [P, K], W [P, K], B [P, 3]."""
-    normal = np.einsum("pk,pi,pj->kij", weights, b, b) + 1e-9 * np.eye(3)
-    rhs = np.einsum("pk,pk,pi->ki", weights, intensity, b)
+    normal = (weights.T @ _outer(b)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
+    rhs = (weights * intensity).T @ b  # [K, 3]
     return np.linalg.solve(normal, rhs[..., None])[..., 0].T
 
 
 def _solve_normals(intensity: np.ndarray, weights: np.ndarray, lights: np.ndarray) -> np.ndarray:
     """Weighted least squares per pixel: B [P, 3] from I [P, K], W [P, K], L [3, K]."""
-    normal = np.einsum("pk,ik,jk->pij", weights, lights, lights) + 1e-9 * np.eye(3)
-    rhs = np.einsum("pk,pk,ik->pi", weights, intensity, lights)
+    normal = (weights @ _outer(lights.T)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
+    rhs = (weights * intensity) @ lights.T  # [P, 3]
     return np.linalg.solve(normal, rhs[..., None])[..., 0]
 
 
@@ -90,18 +101,19 @@ def _highlight_scale(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
     """The depth scale s that puts each image's brightest residuals where the normal is its half vector."""
     residual = intensity - np.clip(b @ lights, 0, None)
     count = max(5, intensity.shape[0] // 1000)
-    top = np.argsort(residual, axis=0)[-count:]  # [count, K]
+    top = np.argpartition(residual, -count, axis=0)[-count:]  # [count, K], in no order
     strength = np.take_along_axis(residual, top, axis=0)
     lit = np.take_along_axis(intensity, top, axis=0)
     images = np.flatnonzero(strength.mean(0) > 0.25 * lit.mean(0))  # a real highlight stands out of the shading
     if len(images) < 3:
         return 1.0, None
     view = np.array([0.0, 0.0, 1.0])
+    candidates = b[top[:, images]]  # [count, k, 3]
     errors = []
     for s in _SCALES:
-        normals = _unit(b / np.array([1.0, 1.0, s]))
+        normals = _unit(candidates / np.array([1.0, 1.0, s]))
         halves = _unit(_unit((lights * np.array([[1.0], [1.0], [s]])).T) + view)  # [K, 3]
-        peaks = _unit(np.einsum("ck,cki->ki", strength[:, images], normals[top[:, images]]))  # [k, 3]
+        peaks = _unit(np.einsum("ck,cki->ki", strength[:, images], normals))  # [k, 3]
         cos = np.clip(np.sum(peaks * halves[images], axis=1), -1.0, 1.0)
         errors.append(float(np.degrees(np.arccos(cos)).mean()))
     best = int(np.argmin(errors))
@@ -120,6 +132,7 @@ def refine_with_shading(
     dark: float = 0.02,
     spread: float = 2.5,
     max_highlight_error_deg: float = 12.0,
+    max_change_deg: float = 20.0,
 ) -> ShadingRefinement:
     """Refine ``prior`` normals with the shading of ``images``, with no light information.
 
@@ -127,7 +140,8 @@ def refine_with_shading(
     prior: [H, W, 3] normals (e.g. ``Prediction.normals``), used where non-zero. depth_scale: "prior" keeps the
     prior's depth scale, "highlights" lets the highlights set it (see the module docstring). dark: values below
     this share of the object's 99th-percentile brightness count as shadow. spread: residuals above this many
-    median absolute residuals count as highlights.
+    median absolute residuals count as highlights. max_change_deg: a refinement that moves the normals more than
+    this on average is not applied.
     Returns a :class:`ShadingRefinement`; raises ValueError on inconsistent shapes or fewer than
     :data:`MIN_REFINE_IMAGES` images.
     """
@@ -166,9 +180,11 @@ def refine_with_shading(
         scale, highlight_error = _highlight_scale(intensity[fitted], b[fitted], lights, max_highlight_error_deg)
         b, lights = b / np.array([1.0, 1.0, scale]), lights * np.array([[1.0], [1.0], [scale]])
     refined = np.where(fitted[:, None], _unit(b), target)
+    change = float(np.degrees(np.arccos(np.clip(np.sum(refined * target, axis=1), -1.0, 1.0))).mean())
+    applied = change <= max_change_deg
     normals = np.zeros((height, width, 3), np.float32)
-    normals[valid] = refined
+    normals[valid] = refined if applied else target
     fitted_map = np.zeros((height, width), bool)
     fitted_map[valid] = fitted
     return ShadingRefinement(normals, valid, lights.T.astype(np.float32), fitted_map,
-                             float(weights.mean()), scale, highlight_error)
+                             float(weights.mean()), scale, highlight_error, change, applied)

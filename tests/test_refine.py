@@ -30,7 +30,8 @@ def test_noisy_prior_is_sharpened_by_the_images_without_lights():
     assert mean_angular_error(prior, scene.normals, scene.mask) > 8.0
     out = refine_with_shading(_lambertian(scene), scene.mask, prior, depth_scale="prior")
     assert mean_angular_error(out.normals, scene.normals, scene.mask) < 1.5
-    assert out.fitted[scene.mask].mean() > 0.99 and out.depth_scale == 1.0
+    assert out.fitted[scene.mask].mean() > 0.99 and out.depth_scale == 1.0 and out.applied
+    assert 8.0 < out.change_deg < 20.0  # it moved the normals by about the prior's noise
     # the lights come out in the prior's frame, up to one common factor
     cos = np.sum(_unit(out.lights) * scene.light_dirs, axis=1)
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 2.0
@@ -60,6 +61,14 @@ def test_without_highlights_the_depth_scale_is_kept():
     prior = _noisy(scene.normals, scene.mask, 8.0, flatten=1.3)
     out = refine_with_shading(_lambertian(scene), scene.mask, prior, depth_scale="highlights")
     assert out.depth_scale == 1.0
+
+
+def test_a_refinement_that_moves_too_far_returns_the_prior():
+    scene = render_blob(size=64, num_lights=16, seed=1)
+    prior = _noisy(scene.normals, scene.mask, 12.0)
+    out = refine_with_shading(_lambertian(scene), scene.mask, prior, max_change_deg=5.0)
+    assert not out.applied and out.change_deg > 5.0
+    np.testing.assert_allclose(out.normals[scene.mask], prior[scene.mask], atol=1e-6)
 
 
 def test_bad_inputs_fail_loudly():
