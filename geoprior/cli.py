@@ -56,7 +56,7 @@ from geoprior.models import GeoUniPS, infer_preset, list_presets, match_presets
 from geoprior.models.pretrained import closest_preset, problem_summary, read_geounips_state_dict
 from geoprior.precision import PRECISIONS
 from geoprior.predict import Predictor
-from geoprior.refine import MIN_REFINE_IMAGES
+from geoprior.refine import MIN_REFINE_IMAGES, ShadingRefinement
 
 __all__ = ["build_parser", "default_checkpoint", "load_model", "main"]
 
@@ -222,7 +222,7 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
             "max_res": predictor.max_res, "tile_size": predictor.tile_size, "dtype": args.dtype,
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
-            "refine_shading": args.refine_shading, **source}
+            **({"refine_shading": True} if args.refine_shading else {}), **source}  # absent: older results match
 
 
 def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -309,12 +309,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "pixel_samples": predictor.pixel_samples,
             **source,
             "settings": settings,
-            "shading_refinement": {"applied": result.refinement.applied,
-                                   "change_deg": round(result.refinement.change_deg, 3),
-                                   "depth_scale": result.refinement.depth_scale,
-                                   "inlier_fraction": round(result.refinement.inlier_fraction, 4),
-                                   "highlight_error_deg": result.refinement.highlight_error_deg}
-            if result.refinement else None,
+            "shading_refinement": _refinement_record(result.refinement),
             "surface": {k: surface_record[k] for k in ("method", "iterations", "energy", "time_s")}
             if surface_record else None,
             "outputs": written + ["result.json"],
@@ -322,6 +317,16 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         atomic_write_text(tmp / "result.json", json.dumps(record, indent=2) + "\n")
         commit_folder(tmp, dest, overwrite=replace)
     return record, False
+
+
+def _refinement_record(refinement: ShadingRefinement | None) -> dict[str, Any] | None:
+    """The ``predict --refine-shading`` summary in result.json (None without it)."""
+    if refinement is None:
+        return None
+    error = refinement.highlight_error_deg
+    return {"applied": refinement.applied, "change_deg": round(refinement.change_deg, 3),
+            "depth_scale": refinement.depth_scale, "inlier_fraction": round(refinement.inlier_fraction, 4),
+            "highlight_error_deg": None if error is None else round(error, 3)}
 
 
 def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Namespace) -> dict[str, Any]:

@@ -27,24 +27,25 @@ from typing import Literal
 
 import numpy as np
 
-from geoprior.eval.woodham import RGB2GRAY_WEIGHTS
+from geoprior.io.images import RGB2GRAY_WEIGHTS
 
 __all__ = ["MIN_REFINE_IMAGES", "ShadingRefinement", "refine_with_shading"]
 
 #: Fewer images than this leave too few lit, highlight-free observations per pixel for a reliable fit.
 MIN_REFINE_IMAGES = 6
 
-_SCALES = np.exp(np.linspace(np.log(1 / 3), np.log(3), 97))  # depth scales tried, 1.0 among them
+_DEPTH_SCALES = np.exp(np.linspace(np.log(1 / 3), np.log(3), 97))  # tried by the highlights, 1.0 among them
 
 
 @dataclass(frozen=True)
 class ShadingRefinement:
-    """normals [H, W, 3] float32 unit (the prior's where a pixel had < 3 usable images), mask [H, W] bool,
-    lights [K, 3] light vectors (direction x intensity, up to one common factor), fitted [H, W] bool pixels
-    fitted from the images, inlier_fraction: share of (pixel, image) values used, depth_scale: s applied
-    (1.0: none), highlight_error_deg: mean angle between highlight normals and half vectors at s (None: no
-    highlights found), change_deg: mean angle between the refined normals and the prior, applied: False when
-    that exceeded ``max_change_deg`` and ``normals`` are the prior's."""
+    """normals [H, W, 3] float32 unit (the prior's where a pixel had < 3 usable images); mask [H, W] bool: the
+    input mask where the prior is a finite non-zero normal; lights [K, 3] light vectors (direction x intensity,
+    up to one common factor; NaN when nothing was fitted); fitted [H, W] bool pixels fitted from the images;
+    inlier_fraction: share of (pixel, image) values used; depth_scale: s applied (1.0: none);
+    highlight_error_deg: mean angle between highlight normals and half vectors at s (None: no highlights found);
+    change_deg: mean angle between the refined normals and the prior; applied: False when that exceeded
+    ``max_change_deg`` (or nothing could be fitted) and ``normals`` are the prior's."""
 
     normals: np.ndarray
     mask: np.ndarray
@@ -69,16 +70,16 @@ def _outer(x: np.ndarray) -> np.ndarray:
 
 def _solve_lights(intensity: np.ndarray, weights: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Weighted least squares per image: L [3, K] from I [P, K], W [P, K], B [P, 3]."""
-    normal = (weights.T @ _outer(b)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
+    gram = (weights.T @ _outer(b)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
     rhs = (weights * intensity).T @ b  # [K, 3]
-    return np.linalg.solve(normal, rhs[..., None])[..., 0].T
+    return np.linalg.solve(gram, rhs[..., None])[..., 0].T
 
 
 def _solve_normals(intensity: np.ndarray, weights: np.ndarray, lights: np.ndarray) -> np.ndarray:
     """Weighted least squares per pixel: B [P, 3] from I [P, K], W [P, K], L [3, K]."""
-    normal = (weights @ _outer(lights.T)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
+    gram = (weights @ _outer(lights.T)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
     rhs = (weights * intensity) @ lights.T  # [P, 3]
-    return np.linalg.solve(normal, rhs[..., None])[..., 0]
+    return np.linalg.solve(gram, rhs[..., None])[..., 0]
 
 
 def _inliers(intensity: np.ndarray, fit: np.ndarray, dark: float, spread: float) -> np.ndarray:
@@ -100,7 +101,7 @@ def _highlight_scale(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
                      max_error_deg: float) -> tuple[float, float | None]:
     """The depth scale s that puts each image's brightest residuals where the normal is its half vector."""
     residual = intensity - np.clip(b @ lights, 0, None)
-    count = max(5, intensity.shape[0] // 1000)
+    count = min(max(5, intensity.shape[0] // 1000), intensity.shape[0])
     top = np.argpartition(residual, -count, axis=0)[-count:]  # [count, K], in no order
     strength = np.take_along_axis(residual, top, axis=0)
     lit = np.take_along_axis(intensity, top, axis=0)
@@ -110,7 +111,7 @@ def _highlight_scale(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
     view = np.array([0.0, 0.0, 1.0])
     candidates = b[top[:, images]]  # [count, k, 3]
     errors = []
-    for s in _SCALES:
+    for s in _DEPTH_SCALES:
         normals = _unit(candidates / np.array([1.0, 1.0, s]))
         halves = _unit(_unit((lights * np.array([[1.0], [1.0], [s]])).T) + view)  # [K, 3]
         peaks = _unit(np.einsum("ck,cki->ki", strength[:, images], normals))  # [k, 3]
@@ -119,7 +120,7 @@ def _highlight_scale(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
     best = int(np.argmin(errors))
     if errors[best] > max_error_deg:
         return 1.0, errors[best]
-    return float(_SCALES[best]), errors[best]
+    return float(_DEPTH_SCALES[best]), errors[best]
 
 
 def refine_with_shading(
@@ -142,8 +143,10 @@ def refine_with_shading(
     this share of the object's 99th-percentile brightness count as shadow. spread: residuals above this many
     median absolute residuals count as highlights. max_change_deg: a refinement that moves the normals more than
     this on average is not applied.
-    Returns a :class:`ShadingRefinement`; raises ValueError on inconsistent shapes or fewer than
-    :data:`MIN_REFINE_IMAGES` images.
+    Non-finite image values count as shadow. Returns a :class:`ShadingRefinement` (the prior, ``applied`` False,
+    when the fit finds nothing to align: fewer than 3 fitted pixels, or fitted normals all in one plane); raises
+    ValueError on inconsistent shapes, fewer than :data:`MIN_REFINE_IMAGES` images, fewer than 3 pixels with a
+    prior normal, or ``iterations`` < 1.
     """
     images = np.asarray(images)
     if images.ndim not in (3, 4) or (images.ndim == 4 and images.shape[3] != 3):
@@ -158,24 +161,31 @@ def refine_with_shading(
                          f"[{height}, {width}, 3] for these images")
     if depth_scale not in ("prior", "highlights"):
         raise ValueError(f"depth_scale must be 'prior' or 'highlights', got {depth_scale!r}")
-    valid = mask & (np.linalg.norm(prior, axis=-1) > 0)
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    valid = mask & (np.linalg.norm(prior, axis=-1) > 0) & np.isfinite(prior).all(axis=-1)
     if valid.sum() < 3:
         raise ValueError("shading refinement needs at least 3 object pixels with a prior normal")
 
     values = images[:, valid].astype(np.float64)  # [K, P, 3] or [K, P]
     intensity = (values @ RGB2GRAY_WEIGHTS if values.ndim == 3 else values).T  # [P, K]
+    intensity = np.where(np.isfinite(intensity), intensity, 0.0)  # unreadable values count as shadow
     intensity = intensity / (np.percentile(intensity, 99) + 1e-12)
     target = _unit(prior[valid])
     b = target.copy()
     weights = (intensity > dark).astype(np.float64)
     for _ in range(iterations):
-        lights = _solve_lights(intensity, weights, b)
-        b = _solve_normals(intensity, weights, lights)
+        used = weights  # the weights of this solve: they decide which pixels were fitted
+        lights = _solve_lights(intensity, used, b)
+        b = _solve_normals(intensity, used, lights)
         weights = _inliers(intensity, np.clip(b @ lights, 0, None), dark, spread).astype(np.float64)
-    fitted = weights.sum(1) >= 3
-    a = _aligning_map(b[fitted], target[fitted])
+    fitted = used.sum(1) >= 3
+    scale, highlight_error, a = 1.0, None, None
+    if fitted.sum() >= 3:
+        a = _aligning_map(b[fitted], target[fitted])
+    if a is None or np.linalg.cond(a) > 1e8:  # nothing to fit, or fitted normals in a plane: keep the prior
+        return _unchanged(target, valid, mask.shape, fitted, float(used.mean()), len(images))
     b, lights = b @ a, np.linalg.solve(a, lights)
-    scale, highlight_error = 1.0, None
     if depth_scale == "highlights":
         scale, highlight_error = _highlight_scale(intensity[fitted], b[fitted], lights, max_highlight_error_deg)
         b, lights = b / np.array([1.0, 1.0, scale]), lights * np.array([[1.0], [1.0], [scale]])
@@ -184,7 +194,21 @@ def refine_with_shading(
     applied = change <= max_change_deg
     normals = np.zeros((height, width, 3), np.float32)
     normals[valid] = refined if applied else target
-    fitted_map = np.zeros((height, width), bool)
-    fitted_map[valid] = fitted
-    return ShadingRefinement(normals, valid, lights.T.astype(np.float32), fitted_map,
-                             float(weights.mean()), scale, highlight_error, change, applied)
+    return ShadingRefinement(normals, valid, lights.T.astype(np.float32), _scatter(fitted, valid),
+                             float(used.mean()), scale, highlight_error, change, applied)
+
+
+def _scatter(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """[P] bool over ``valid`` -> [H, W] bool."""
+    full = np.zeros(valid.shape, bool)
+    full[valid] = values
+    return full
+
+
+def _unchanged(target: np.ndarray, valid: np.ndarray, size: tuple[int, int], fitted: np.ndarray,
+               inlier_fraction: float, num_images: int) -> ShadingRefinement:
+    """The prior itself, as a refinement that was not applied (no lights found)."""
+    normals = np.zeros((*size, 3), np.float32)
+    normals[valid] = target
+    return ShadingRefinement(normals, valid, np.full((num_images, 3), np.nan, np.float32), _scatter(fitted, valid),
+                             inlier_fraction, 1.0, None, 0.0, False)

@@ -14,13 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 from geoprior.io.datasets import PSObject
+from geoprior.io.images import RGB2GRAY_WEIGHTS
 
 __all__ = ["RGB2GRAY_WEIGHTS", "woodham", "woodham_object"]
-
-#: MATLAB ``rgb2gray`` weights: first row of the inverse NTSC YIQ matrix (0.298936, 0.587043, 0.114021).
-RGB2GRAY_WEIGHTS: np.ndarray = np.linalg.inv(
-    np.array([[1.0, 0.956, 0.621], [1.0, -0.272, -0.647], [1.0, -1.106, 1.703]])
-)[0]
 
 
 def woodham(

@@ -27,6 +27,7 @@ from geoprior.io.atomic import atomic_write
 
 __all__ = [
     "IMAGE_EXTENSIONS",
+    "RGB2GRAY_WEIGHTS",
     "ImageData",
     "MaskData",
     "decode_normal_map",
@@ -43,6 +44,11 @@ __all__ = [
     "write_normal_png",
     "write_tiled_preview",
 ]
+
+#: MATLAB ``rgb2gray`` weights: first row of the inverse NTSC YIQ matrix (0.298936, 0.587043, 0.114021).
+RGB2GRAY_WEIGHTS: np.ndarray = np.linalg.inv(
+    np.array([[1.0, 0.956, 0.621], [1.0, -0.272, -0.647], [1.0, -1.106, 1.703]])
+)[0]
 
 _logger = logging.getLogger(__name__)
 
