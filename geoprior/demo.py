@@ -116,7 +116,8 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
             if name == "geounips+shading":
                 assert network is not None, "geounips+shading follows geounips in the method list"
                 start = time.perf_counter()
-                refined = refine_with_shading(obj.images[network.indices], scene.mask & network.mask, network.normals)
+                # the same call as run_object(..., refine_shading=True), on the network run already made
+                refined = refine_with_shading(obj.images[network.indices], network.mask, network.normals)
                 normals, elapsed = refined.normals, network.time_s + time.perf_counter() - start
                 entry["by_k"][f"K={k}"] = {"applied": refined.applied, "depth_scale": refined.depth_scale}
             else:

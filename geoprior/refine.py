@@ -180,35 +180,22 @@ def refine_with_shading(
         b = _solve_normals(intensity, used, lights)
         weights = _inliers(intensity, np.clip(b @ lights, 0, None), dark, spread).astype(np.float64)
     fitted = used.sum(1) >= 3
-    scale, highlight_error, a = 1.0, None, None
-    if fitted.sum() >= 3:
-        a = _aligning_map(b[fitted], target[fitted])
-    if a is None or np.linalg.cond(a) > 1e8:  # nothing to fit, or fitted normals in a plane: keep the prior
-        return _unchanged(target, valid, mask.shape, fitted, float(used.mean()), len(images))
-    b, lights = b @ a, np.linalg.solve(a, lights)
-    if depth_scale == "highlights":
-        scale, highlight_error = _highlight_scale(intensity[fitted], b[fitted], lights, max_highlight_error_deg)
-        b, lights = b / np.array([1.0, 1.0, scale]), lights * np.array([[1.0], [1.0], [scale]])
-    refined = np.where(fitted[:, None], _unit(b), target)
+    a = _aligning_map(b[fitted], target[fitted]) if fitted.sum() >= 3 else None
+    found = a is not None and np.linalg.cond(a) <= 1e8  # else nothing to fit, or fitted normals in a plane
+    scale, highlight_error, refined = 1.0, None, target
+    if not found:
+        lights = np.full((3, num), np.nan)
+    else:
+        b, lights = b @ a, np.linalg.solve(a, lights)
+        if depth_scale == "highlights":
+            scale, highlight_error = _highlight_scale(intensity[fitted], b[fitted], lights, max_highlight_error_deg)
+            b, lights = b / np.array([1.0, 1.0, scale]), lights * np.array([[1.0], [1.0], [scale]])
+        refined = np.where(fitted[:, None], _unit(b), target)
     change = float(np.degrees(np.arccos(np.clip(np.sum(refined * target, axis=1), -1.0, 1.0))).mean())
-    applied = change <= max_change_deg
+    applied = found and change <= max_change_deg
     normals = np.zeros((height, width, 3), np.float32)
     normals[valid] = refined if applied else target
-    return ShadingRefinement(normals, valid, lights.T.astype(np.float32), _scatter(fitted, valid),
-                             float(used.mean()), scale, highlight_error, change, applied)
-
-
-def _scatter(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """[P] bool over ``valid`` -> [H, W] bool."""
-    full = np.zeros(valid.shape, bool)
-    full[valid] = values
-    return full
-
-
-def _unchanged(target: np.ndarray, valid: np.ndarray, size: tuple[int, int], fitted: np.ndarray,
-               inlier_fraction: float, num_images: int) -> ShadingRefinement:
-    """The prior itself, as a refinement that was not applied (no lights found)."""
-    normals = np.zeros((*size, 3), np.float32)
-    normals[valid] = target
-    return ShadingRefinement(normals, valid, np.full((num_images, 3), np.nan, np.float32), _scatter(fitted, valid),
-                             inlier_fraction, 1.0, None, 0.0, False)
+    fitted_map = np.zeros((height, width), bool)
+    fitted_map[valid] = fitted
+    return ShadingRefinement(normals, valid, lights.T.astype(np.float32), fitted_map, float(used.mean()), scale,
+                             highlight_error, change, applied)
