@@ -10,6 +10,7 @@ and replaced forwards belong to the wrapper: :meth:`GraftedNetwork.remove_hooks`
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import itertools
 import logging
@@ -24,7 +25,8 @@ from geoprior.checkpoint import CheckpointError, load_strict, save_safetensors, 
 
 from .widen import extra_parameter_names, extra_parameters
 
-__all__ = ["GraftedNetwork", "save_grafted", "load_grafted", "split_counts", "host_for_graft"]
+__all__ = ["GraftedNetwork", "build_graft", "check_graft_options", "host_for_graft", "load_grafted", "save_grafted",
+           "split_counts", "unchanged_on_failure"]
 
 _logger = logging.getLogger(__name__)
 
@@ -40,6 +42,56 @@ def split_counts(num_images: Tensor | Sequence[int] | int, total: int) -> list[i
 def host_for_graft(net: nn.Module, inplace: bool) -> nn.Module:
     """``net`` itself (``inplace``) or a deep copy, so that the caller's network stays a usable reference."""
     return net if inplace else copy.deepcopy(net)
+
+
+def check_graft_options(geometry: nn.Module, geometry_resolution: int | tuple[int, int],
+                        input_scaling: str) -> tuple[int, int]:
+    """The options every graft shares, checked before anything is changed -> (height, width) for the branch."""
+    size = (geometry_resolution,) * 2 if isinstance(geometry_resolution, int) else tuple(geometry_resolution)
+    patch = int(getattr(getattr(geometry, "backbone", None), "patch_size", 14))
+    if len(size) != 2 or any(int(s) != s or s <= 0 or s % patch for s in size):
+        raise ValueError(f"geometry_resolution must be positive multiples of the patch size {patch}, got {size}")
+    if input_scaling not in ("max", "none"):
+        raise ValueError(f"input_scaling must be 'max' or 'none', got {input_scaling!r}")
+    return int(size[0]), int(size[1])
+
+
+_MISSING = object()
+
+
+@contextlib.contextmanager
+def unchanged_on_failure(net: nn.Module) -> Iterator[None]:
+    """Put ``net`` back as it was if the body raises: every module's children (widening swaps them), forward
+    hooks and instance ``forward``. So a graft that fails half-way (a layer that cannot be widened after another
+    was) leaves an ``inplace`` host exactly as the caller gave it."""
+    saved = [(m, dict(m._modules), dict(m._forward_hooks), dict(m._forward_pre_hooks),
+              dict(m._forward_hooks_with_kwargs), dict(m._forward_pre_hooks_with_kwargs),
+              m.__dict__.get("forward", _MISSING)) for m in net.modules()]
+    try:
+        yield
+    except BaseException:
+        for module, children, hooks, pre_hooks, hook_kwargs, pre_kwargs, forward in saved:
+            for table, before in ((module._modules, children), (module._forward_hooks, hooks),
+                                  (module._forward_pre_hooks, pre_hooks),
+                                  (module._forward_hooks_with_kwargs, hook_kwargs),
+                                  (module._forward_pre_hooks_with_kwargs, pre_kwargs)):
+                table.clear()
+                table.update(before)
+            if forward is _MISSING:
+                module.__dict__.pop("forward", None)
+            else:
+                module.__dict__["forward"] = forward
+        raise
+
+
+def build_graft(cls: type[GraftedNetwork], net: nn.Module, branch: nn.Module, *, inplace: bool,
+                geometry_resolution: int | tuple[int, int], input_scaling: str, **options) -> GraftedNetwork:
+    """``cls(host, branch, ...)`` on ``net`` (``inplace``) or a deep copy: the shared options are checked first,
+    and a failure while widening leaves ``net`` unchanged (:func:`unchanged_on_failure`)."""
+    check_graft_options(branch, geometry_resolution, input_scaling)
+    host = host_for_graft(net, inplace)
+    with unchanged_on_failure(host):
+        return cls(host, branch, geometry_resolution=geometry_resolution, input_scaling=input_scaling, **options)
 
 
 class GraftedNetwork(nn.Module):
@@ -69,13 +121,8 @@ class GraftedNetwork(nn.Module):
         super().__init__()
         self.host = host
         self.geometry = geometry
-        size = (geometry_resolution,) * 2 if isinstance(geometry_resolution, int) else tuple(geometry_resolution)
-        patch = int(getattr(getattr(geometry, "backbone", None), "patch_size", 14))
-        if len(size) != 2 or any(s <= 0 or s % patch for s in size):
-            raise ValueError(f"geometry_resolution must be positive multiples of the patch size {patch}, got {size}")
-        if input_scaling not in ("max", "none"):
-            raise ValueError(f"input_scaling must be 'max' or 'none', got {input_scaling!r}")
-        self.geometry_resolution: tuple[int, int] = size  # type: ignore[assignment]
+        self.geometry_resolution: tuple[int, int] = check_graft_options(geometry, geometry_resolution,
+                                                                        input_scaling)
         self.input_scaling = input_scaling
         self._handles: list[torch.utils.hooks.RemovableHandle] = []
         self._replaced: list[nn.Module] = []

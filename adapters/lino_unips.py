@@ -50,7 +50,7 @@ from geoprior.decoder import GLCAggregation, GLCUpsample
 from geoprior.layers import CommunicationBlock
 
 from .glc_graft import AGGREGATION_BLOCK, UPSAMPLE_BLOCK, GLCGraft
-from .grafting import GraftedNetwork, host_for_graft
+from .grafting import GraftedNetwork, build_graft
 from .widen import concat_like, dense_like
 
 __all__ = ["LinoUniPSStandIn", "GraftedLinoUniPS", "graft", "filter_lino_unips", "load_lino_unips",
@@ -261,9 +261,9 @@ def graft(net: nn.Module, branch: nn.Module, *, geometry_resolution: int | tuple
     geometry map resized back to the sub-image's full resolution. ``inplace=False`` deep-copies ``net``. The
     host's ``requires_grad`` flags are left as they are (see :class:`~geoprior_adapters.GraftedNetwork`).
     """
-    return GraftedLinoUniPS(host_for_graft(net, inplace), branch, geometry_resolution=geometry_resolution,
-                            widen_aggregation=widen_aggregation, train_baseline=train_baseline,
-                            input_scaling=input_scaling)
+    return build_graft(GraftedLinoUniPS, net, branch, inplace=inplace,  # type: ignore[return-value]
+                       geometry_resolution=geometry_resolution, input_scaling=input_scaling,
+                       widen_aggregation=widen_aggregation, train_baseline=train_baseline)
 
 
 def filter_lino_unips(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:

@@ -57,7 +57,7 @@ from torch import Tensor, nn
 from geoprior.checkpoint import CheckpointError, load_strict, state_dict_from, strip_prefix
 from geoprior.layers import PMA
 
-from .grafting import GraftedNetwork, host_for_graft
+from .grafting import GraftedNetwork, build_graft
 from .widen import concat_like, get_module, widen_module
 
 __all__ = ["UniMSPSStandIn", "UniMSPSDriverStandIn", "GraftedUniMSPS", "graft", "filter_uni_msps", "load_uni_msps",
@@ -273,8 +273,9 @@ def graft(net: nn.Module, branch: nn.Module, *, site: str = "up_block2",
     is resized to the site's grid. ``inplace=False`` deep-copies ``net``. The host's ``requires_grad`` flags
     are left as they are (see :class:`~geoprior_adapters.GraftedNetwork`).
     """
-    return GraftedUniMSPS(host_for_graft(net, inplace), branch, site=site, geometry_resolution=geometry_resolution,
-                          train_baseline=train_baseline, input_scaling=input_scaling)
+    return build_graft(GraftedUniMSPS, net, branch, inplace=inplace,  # type: ignore[return-value]
+                       geometry_resolution=geometry_resolution, input_scaling=input_scaling,
+                       site=site, train_baseline=train_baseline)
 
 
 def filter_uni_msps(state_dict: Mapping[str, Tensor], sub_network: str | None = None) -> dict[str, Tensor]:

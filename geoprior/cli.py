@@ -43,7 +43,7 @@ from geoprior.eval.runner import (
     run_object,
 )
 from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
-from geoprior.io.datasets import PSObject, read_object
+from geoprior.io.datasets import PSObject, input_fingerprint, read_object
 from geoprior.io.images import (
     write_error_map,
     write_mask,
@@ -88,9 +88,12 @@ def _positive_int(text: str) -> int:
 
 def _int_list(text: str) -> list[int]:
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
+        values = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected at least one integer (e.g. 0,1,2), got {text!r}")
+    return values
 
 
 def _k_list(text: str) -> list[int | None]:
@@ -217,19 +220,78 @@ def _object_name(folder: Path) -> str:
 
 
 def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: dict[str, Any]) -> dict[str, Any]:
-    """What a result depends on, stored in result.json: a rerun reuses a result only if they are the same."""
+    """What every result of this run depends on, stored in result.json; :func:`_object_identity` adds the input."""
     return {"seed": args.seed, "max_images": args.max_images, "protocol": args.protocol,
             "max_res": predictor.max_res, "tile_size": predictor.tile_size, "dtype": args.dtype,
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
-            **({"refine_shading": True} if args.refine_shading else {}), **source}  # absent: older results match
+            "refine_shading": bool(args.refine_shading), **source}
+
+
+def _object_identity(settings: dict[str, Any], folder: Path) -> dict[str, Any]:
+    """``settings`` plus the identity of the input folder (resolved path and a fingerprint of its files)."""
+    return {**settings, "input": input_fingerprint(folder)}
 
 
 def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
-    """The ``predict --surface`` options a result depends on (None without ``--surface``)."""
+    """The ``predict --surface`` options a result depends on (None without ``--surface``); the camera by the
+    contents of the intrinsics file (read once by :func:`_check_surface_options`), not its name."""
     if not getattr(args, "surface", False):
         return None
-    return {key: getattr(args, key) for key in ("surface_method", "intrinsics", "focal", "k", "max_iter", "tol", "obj")}
+    settings = {key: getattr(args, key) for key in ("surface_method", "scheme", "k", "max_iter", "tol", "obj")}
+    matrix = getattr(args, "intrinsics_matrix", None)
+    settings["camera"] = ({"intrinsics": matrix} if matrix is not None else {"focal": args.focal}
+                          if args.focal is not None else "orthographic")
+    return settings
+
+
+_ABSENT = "<absent>"
+
+
+def setting_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """Every key whose value differs between two settings records, compared both ways (a key present in only
+    one of them differs too), as ``"key: old -> new"``."""
+    keys = sorted(set(saved) | set(current))
+    return [f"{key}: {saved.get(key, _ABSENT)!r} -> {current.get(key, _ABSENT)!r}" for key in keys
+            if saved.get(key, _ABSENT) != current.get(key, _ABSENT)]
+
+
+def _check_surface_options(args: argparse.Namespace) -> None:
+    """``predict --surface``: check every surface option, the intrinsics file and scipy before any object runs
+    (and keep the intrinsics matrix for the settings)."""
+    args.intrinsics_matrix = None
+    if not args.surface:
+        return
+    try:
+        import scipy.sparse  # noqa: F401
+    except ImportError:
+        raise CLIError("--surface needs scipy: pip install 'geoprior[surface]'") from None
+    if args.max_iter < 1:
+        raise CLIError(f"--max-iter must be >= 1, got {args.max_iter}")
+    if not (args.tol > 0 and np.isfinite(args.tol)):
+        raise CLIError(f"--tol must be a positive number, got {args.tol}")
+    if not (args.k > 0 and np.isfinite(args.k)):
+        raise CLIError(f"--k must be a positive number, got {args.k}")
+    if args.focal is not None and not (np.isfinite(args.focal) and args.focal > 0):
+        raise CLIError(f"--focal must be a positive number of pixels, got {args.focal}")
+    if args.intrinsics:
+        from geoprior.surface.camera import read_intrinsics
+
+        try:
+            args.intrinsics_matrix = read_intrinsics(args.intrinsics).matrix.tolist()
+        except (OSError, ValueError) as err:
+            raise CLIError(f"--intrinsics {args.intrinsics}: {err}") from None
+
+
+def _check_unique_names(objects: Sequence[Path]) -> None:
+    """Each object writes OUT/<name>/: two inputs with one name (``ball/`` and ``ball.data/``) are an error."""
+    by_name: dict[str, list[Path]] = {}
+    for folder in objects:
+        by_name.setdefault(_object_name(folder), []).append(folder)
+    clashes = {name: folders for name, folders in by_name.items() if len(folders) > 1}
+    if clashes:
+        listed = "; ".join(f"{name}: {', '.join(str(f) for f in folders)}" for name, folders in clashes.items())
+        raise CLIError(f"objects that would write the same output folder: {listed}; rename one of them")
 
 
 def _finished_record(dest: Path, settings: dict[str, Any]) -> dict[str, Any] | None:
@@ -246,10 +308,11 @@ def _finished_record(dest: Path, settings: dict[str, Any]) -> dict[str, Any] | N
     if not isinstance(saved, dict):
         raise FileExistsError(f"{dest}: exists from a run that recorded no settings (an older geoprior); pass "
                               "--overwrite to replace it")
-    changed = [f"{key} {saved.get(key)!r} -> {value!r}" for key, value in settings.items() if saved.get(key) != value]
+    changed = setting_differences(saved, settings)
     if changed:
-        raise FileExistsError(f"{dest}: exists from a run with other settings ({'; '.join(changed[:3])}); "
-                              "pass --overwrite to replace it")
+        more = f"; and {len(changed) - 4} more" if len(changed) > 4 else ""
+        raise FileExistsError(f"{dest}: exists from a run with other settings or another input "
+                              f"({'; '.join(changed[:4])}{more}); pass --overwrite to replace it")
     if not all((dest / name).is_file() for name in record["outputs"]):
         return None
     return record
@@ -263,7 +326,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
     an incomplete one of ours is redone, so a killed job picks up where it stopped."""
     name = _object_name(folder)
     dest = out / name
-    settings = _predict_settings(args, predictor, source)
+    settings = _object_identity(_predict_settings(args, predictor, source), folder)
     replace = args.overwrite
     if dest.exists() and not args.overwrite:
         done = _finished_record(dest, settings)
@@ -287,12 +350,12 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             written.append(write_error_map(tmp / "error30.png", result.error, 30.0, mask=result.eval_mask).name)
         written.append(write_tiled_preview(tmp / "inputs.png", _preview_stack(obj, result.indices)).name)
         surface_record = _write_surface(tmp, obj, result, args) if args.surface else None
-        if surface_record is not None:
+        if surface_record is not None and "error" not in surface_record:
             written += surface_record["outputs"]
         prediction = result.prediction
         record = {
             "object": name,
-            "input": str(folder),
+            "input": settings["input"]["path"],
             "mae_deg": result.mae,
             "protocol": result.protocol,
             "time_s": round(result.time_s, 4),
@@ -310,8 +373,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             **source,
             "settings": settings,
             "shading_refinement": _refinement_record(result.refinement),
-            "surface": {k: surface_record[k] for k in ("method", "iterations", "energy", "time_s")}
-            if surface_record else None,
+            "surface": _surface_summary(surface_record),
             "outputs": written + ["result.json"],
         }
         atomic_write_text(tmp / "result.json", json.dumps(record, indent=2) + "\n")
@@ -330,16 +392,35 @@ def _refinement_record(refinement: ShadingRefinement | None) -> dict[str, Any] |
 
 
 def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Namespace) -> dict[str, Any]:
-    """``predict --surface``: integrate the predicted normals into ``folder`` (coloured by the mean image)."""
-    from geoprior.surface.cli import camera_from_args, integrate_with_progress, write_surface_outputs
+    """``predict --surface``: integrate the predicted normals into ``folder`` (coloured by the mean image).
 
-    camera = camera_from_args(args, result.normals.shape[:2])
-    surface = integrate_with_progress(result.normals, result.mask, camera, args, source=f"{folder.name} normals",
-                                      back_facing="clamp")  # network normals: tilt the few back-facing ones
-    mean = obj.images[result.indices].mean(axis=0)
-    colors = mean / (float(mean.max()) or 1.0)
-    names = write_surface_outputs(folder, surface, colors, obj=args.obj)
-    return {**surface.to_json(), "outputs": names}
+    A surface that fails (a solve that does not converge, a degenerate mask) fails only the surface part: its
+    files are removed from ``folder`` and ``{"error": ...}`` is returned, so the normals are still written."""
+    from geoprior.surface.cli import SURFACE_FILES, camera_from_args, integrate_with_progress, write_surface_outputs
+
+    try:
+        camera = camera_from_args(args, result.normals.shape[:2])
+        surface = integrate_with_progress(result.normals, result.mask, camera, args,
+                                          source=f"{folder.name} normals",
+                                          back_facing="clamp")  # network normals: tilt the few back-facing ones
+        mean = obj.images[result.indices].mean(axis=0)
+        colors = mean / (float(mean.max()) or 1.0)
+        names = write_surface_outputs(folder, surface, colors, obj=args.obj, extra={"scheme": args.scheme})
+    except (ValueError, ArithmeticError, MemoryError) as err:
+        for name in (*SURFACE_FILES, "mesh.obj"):
+            (folder / name).unlink(missing_ok=True)
+        _logger.debug("surface failed", exc_info=True)
+        return {"error": f"{type(err).__name__}: {err}"}
+    return {**surface.to_json(), "scheme": args.scheme, "outputs": names}
+
+
+def _surface_summary(record: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The surface part of result.json: what ran, or the error that failed it (None without ``--surface``)."""
+    if record is None:
+        return None
+    if "error" in record:
+        return {"error": record["error"]}
+    return {k: record[k] for k in ("method", "scheme", "iterations", "energy", "time_s")}
 
 
 def _progress(iterable, total: int, desc: str, proc: Process):
@@ -381,6 +462,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         raise CLIError(f"--refine-shading needs at least {MIN_REFINE_IMAGES} images, got --max-images "
                        f"{args.max_images}")
     objects = find_objects(args.input)
+    _check_unique_names(objects)
+    _check_surface_options(args)
     out = _prepare_output(Path(args.output))
     if "exr" in args.format:
         try:
@@ -405,7 +488,10 @@ def _cmd_predict(args: argparse.Namespace) -> int:
             mae_text = f"MAE {mae:.2f} deg" if mae is not None else "no GT"
             what = "complete already, kept" if reused else f"{record['num_images']} images, {record['time_s']:.1f} s"
             print(f"{record['object']}: {mae_text}, {what} -> {out / record['object']}")
-            results.append((index, (record, reused, None)))
+            surface_error = (record.get("surface") or {}).get("error")
+            if surface_error:  # the normals are written; only the surface part failed
+                print(f"geoprior predict: error: {folder}: surface: {surface_error}", file=sys.stderr)
+            results.append((index, (record, reused, f"surface: {surface_error}" if surface_error else None)))
         gathered = gather_all(results, len(objects), proc)
     finally:
         teardown(proc)
@@ -444,7 +530,8 @@ def _eval_settings(args: argparse.Namespace, predictor: Predictor | None, source
 
 
 def _saved_runs(path: Path, settings: dict[str, Any]) -> list[ObjectRecord] | None:
-    """An object's records from ``--records`` if complete and of these settings; None if absent or unreadable."""
+    """An object's records from ``--records`` if complete and of these settings (the input's identity
+    included, compared both ways); None if absent or unreadable."""
     try:
         saved = json.loads(path.read_text())
         runs = [ObjectRecord(**run) for run in saved["runs"]]
@@ -453,9 +540,12 @@ def _saved_runs(path: Path, settings: dict[str, Any]) -> list[ObjectRecord] | No
     except (OSError, ValueError, KeyError, TypeError):
         _logger.warning("%s: unreadable; the object is evaluated again", path)
         return None
-    if saved.get("settings") != settings:
-        raise FileExistsError(f"{path}: records of a run with other settings; pass --overwrite to replace them, "
-                              "or another --records folder")
+    recorded = saved.get("settings")
+    changed = setting_differences(recorded if isinstance(recorded, dict) else {}, settings)
+    if changed:
+        raise FileExistsError(f"{path}: records of a run with other settings or another input "
+                              f"({'; '.join(changed[:4])}); pass --overwrite to replace them, or another --records "
+                              "folder")
     return runs
 
 
@@ -464,6 +554,7 @@ def _eval_object(folder: Path, args: argparse.Namespace, predictor: Predictor | 
     """(records of one object's runs, reused from ``--records``); complete records are saved there atomically."""
     path = records / f"{folder.name}.json" if records is not None else None
     try:
+        settings = _object_identity(settings, folder)
         if path is not None and not args.overwrite:
             runs = _saved_runs(path, settings)
             if runs is not None:
@@ -519,8 +610,15 @@ def _make_prior(args: argparse.Namespace, device: torch.device):
 def _cmd_eval(args: argparse.Namespace) -> int:
     objects = find_objects(args.dataset)
     for target in (args.json, args.csv):
-        if target is not None and Path(target).exists() and not args.overwrite:
+        if target is None:
+            continue
+        if Path(target).exists() and not args.overwrite:
             raise CLIError(f"{target}: exists; pass --overwrite to replace it")
+        if Path(target).is_dir():
+            raise CLIError(f"{target}: is a folder; give a file name")
+        parent = Path(target).parent
+        if not parent.is_dir():
+            raise CLIError(f"{target}: the folder {parent} does not exist (nothing was evaluated)")
     records_dir = _prepare_output(Path(args.records)) if args.records else None
     proc = _start_processes(args)
     try:
@@ -622,7 +720,7 @@ def _cmd_weights(args: argparse.Namespace) -> int:
 def _model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None:
     group = parser.add_argument_group("model")
     group.add_argument("--checkpoint", help="official ckpt.pytmodel, a .safetensors from 'geoprior convert', a folder, "
-                       "or a Hub name ('geounips', 'org/name[@rev][/file]'; see 'geoprior weights')")
+                       "or a Hub name ('geounips', 'org/name[@rev]', 'hf://org/name/file'; see 'geoprior weights')")
     group.add_argument("--preset", help=f"model preset ({', '.join(list_presets())}); default: from the checkpoint")
     group.add_argument("--random-weights", action="store_true",
                        help="no checkpoint: fresh random weights of --preset (smoke tests only; meaningless normals)")

@@ -162,10 +162,17 @@ def _pick_in_folder(folder: Path, filename: str | None) -> Path:
 
 
 def _looks_local(text: str) -> bool:
-    """A string meant as a path: absolute, ./ ../ ~, a Windows drive, or 'folder/file.<weights suffix>'."""
+    """A string meant as a path: absolute, ./ ../ ~, a Windows drive, no slash, or any name ending in a weights
+    suffix (``runs/micro/model.safetensors``). A Hub file is named with ``hf://`` or a revision
+    (``hf://org/name/file.pt``, ``org/name@rev/file.pt``); ``org/name`` alone is a Hub repo."""
+    if text.startswith("hf://"):
+        return False
     if text.startswith(("/", "./", "../", "~", "\\")) or re.match(r"^[A-Za-z]:[\\/]", text):
         return True
-    return "/" not in text.removeprefix("hf://") or (text.count("/") == 1 and text.endswith(WEIGHT_SUFFIXES))
+    if "/" not in text:
+        return True
+    revision = "@" in text.split("/")[1]
+    return text.lower().endswith(WEIGHT_SUFFIXES) and not revision
 
 
 def cached_path(repo_id: str, filename: str, revision: str | None = None) -> Path | None:
@@ -236,8 +243,9 @@ def resolve_weights(name_or_path: str | os.PathLike, *, filename: str | None = N
 
     Accepted, in this order: an existing file; an existing folder (its one weight file, or ``filename``);
     a known name (``geounips``, ``vggt-1b``, ``lino-unips``, ... see :data:`KNOWN_WEIGHTS`); a Hub repo id
-    ``org/name[@revision][/file]`` (``filename`` / ``revision`` may be given as arguments instead; a known
-    repo's file is the default). ``sha256`` (or the digest recorded for a known file) is verified, else
+    ``org/name[@revision]``, or a file in one as ``hf://org/name[@revision]/file`` or ``org/name@revision/file``
+    (``filename`` / ``revision`` may be given as arguments instead; a known repo's file is the default). A name
+    ending in a weights suffix is otherwise a local path: when it does not exist, it is a missing file. ``sha256`` (or the digest recorded for a known file) is verified, else
     :class:`ChecksumMismatchError`. Anything that cannot be found raises :class:`WeightsNotFoundError`
     (a ``FileNotFoundError``) naming what was looked for.
     """
@@ -253,7 +261,7 @@ def resolve_weights(name_or_path: str | os.PathLike, *, filename: str | None = N
                                    f"{entry.url} and pass its local path.")
     if entry is None and (isinstance(name_or_path, os.PathLike) or _looks_local(text)):
         raise WeightsNotFoundError(f"checkpoint not found: {text} (no such file or folder; for the Hub give "
-                                   "'org/name[@revision][/file]'; known names: "
+                                   "'org/name[@revision]' or 'hf://org/name[@revision]/file'; known names: "
                                    f"{', '.join(e.name for e in KNOWN_WEIGHTS)})")
     if entry is not None:
         repo_id, spec_revision, spec_file = entry.repo_id, None, None

@@ -481,6 +481,11 @@ class Predictor:
         if images.ndim != 5 or mask.ndim != 4 or images.shape[-2:] != mask.shape[-2:]:
             raise ValueError(f"expected images [B, K, 3, h, h] and mask [B, 1, h, h], got {tuple(images.shape)} "
                              f"and {tuple(mask.shape)}")
+        if images.shape[-1] != images.shape[-2]:
+            raise ValueError(f"predict_torch needs a square working grid [B, K, 3, h, h], got {tuple(images.shape)}; "
+                             "predict() crops and resizes any image to one")
+        if mask.shape[0] != images.shape[0] or mask.shape[1] != 1:
+            raise ValueError(f"mask must be [B, 1, h, h] for images {tuple(images.shape)}, got {tuple(mask.shape)}")
         host_mask = mask.detach()[:, 0].cpu().numpy() > 0
         return self._predict_tiles(images, mask, host_mask, generator, pixel_samples, context)
 

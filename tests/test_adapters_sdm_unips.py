@@ -142,3 +142,37 @@ def test_save_reload_and_baseline_checkpoint(branch, inputs, tmp_path):
         bad = dict(net.state_dict())
         bad["regressor.prediction_normal.regression.2.bias"] = torch.zeros(4)
         load_sdm_unips(fresh, bad)
+
+
+def _structure(net: torch.nn.Module) -> list[tuple[str, str, int]]:
+    """(name, class, id) of every submodule, and its hooks, to see that nothing was swapped or added."""
+    return [(name, type(m).__name__, id(m), len(m._forward_hooks) + len(m._forward_pre_hooks))
+            for name, m in net.named_modules()]
+
+
+@pytest.mark.parametrize("failure", ["resolution", "aggregation block"])
+def test_failed_inplace_graft_leaves_the_host_as_it_was(branch, inputs, failure):
+    """Validation before change: a graft that fails (a bad option, or a layer that cannot be widened after
+    another one was) leaves the caller's network exactly as it was, and it still computes the same normals."""
+    torch.manual_seed(0)
+    host = SDMUniPSNet(pixel_samples=48, **SMALL).eval()
+    with torch.no_grad():
+        before = _normals(host, inputs)
+    structure, state = _structure(host), {k: v.clone() for k, v in host.state_dict().items()}
+    options = dict(geometry_resolution=GEO_RES, widen_aggregation=True, inplace=True)
+    if failure == "resolution":
+        options["geometry_resolution"] = 50  # not a multiple of 14
+        match = "multiples of the patch size"
+    else:  # the upsampling block can be widened, the aggregation block's ln0 cannot
+        host.glc_aggregation.aggregation.enc[0].mab.ln0 = torch.nn.BatchNorm1d(4)
+        structure, state = _structure(host), {k: v.clone() for k, v in host.state_dict().items()}
+        match = "ln0 should be nn.LayerNorm"
+    with pytest.raises((ValueError, TypeError), match=match):
+        graft(host, branch, **options)
+    assert _structure(host) == structure
+    assert host.glc_upsample.comm.enc[0].mab.fc_q.in_features == 259
+    after = host.state_dict()
+    assert list(after) == list(state) and all(torch.equal(after[k], state[k]) for k in state)
+    if failure == "resolution":
+        with torch.no_grad():
+            assert torch.equal(_normals(host, inputs), before)

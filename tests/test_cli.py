@@ -356,7 +356,7 @@ def test_predict_refine_shading_sharpens_the_shipped_model(tmp_path: Path, capsy
         status, _, stderr = run_cli(capsys, "predict", folder, "-o", out, *flag)
         assert status == 0, stderr
         record = json.loads((out / "blobPNG" / "result.json").read_text())
-        assert record["settings"].get("refine_shading", False) is bool(flag)  # absent without the flag
+        assert record["settings"]["refine_shading"] is bool(flag)
         maes[bool(flag)] = record["mae_deg"]
     assert record["shading_refinement"]["applied"] and record["shading_refinement"]["depth_scale"] > 1.0
     assert maes[True] < 8.0 < maes[False]  # measured 5.79 against 12.81

@@ -200,6 +200,40 @@ def test_image_folder_natural_order(tmp_path: Path) -> None:
     assert obj.normal_gt is None
 
 
+def test_image_folder_reads_the_ground_truth_it_knows(tmp_path: Path) -> None:
+    """A plain image folder with DiLiGenT's Normal_gt.png keeps its GT (and the mask it implies)."""
+    folder = tmp_path / "scene"
+    folder.mkdir()
+    for k in (1, 2):
+        _write_rgb(folder / f"img{k}.png", np.full((H, W, 3), 40 * k, np.uint8))
+    gt = np.zeros((H, W, 3), np.uint8)
+    gt[1:-1, 1:-1] = (128, 128, 255)  # DiLiGenT v/128 - 1: facing the camera
+    _write_rgb(folder / "Normal_gt.png", gt)
+    obj = read_object(folder)
+    assert obj.meta["format"] == "image_folder" and obj.meta["normal_file"] == "Normal_gt.png"
+    assert obj.num_images == 2 and obj.normal_gt is not None
+    np.testing.assert_allclose(obj.normal_gt[2, 2], (0, 0, 1), atol=1e-6)  # decoded, then unit length
+    assert obj.mask is not None and obj.mask.sum() == (H - 2) * (W - 2)
+
+
+def test_input_fingerprint_tells_same_named_folders_apart(tmp_path: Path) -> None:
+    from geoprior.io.datasets import input_fingerprint
+
+    a, b = tmp_path / "a" / "blob", tmp_path / "b" / "blob"
+    for folder, value in ((a, 10), (b, 10)):
+        folder.mkdir(parents=True)
+        _write_rgb(folder / "L1.png", np.full((H, W, 3), value, np.uint8))
+    first = input_fingerprint(a)
+    assert first == input_fingerprint(a)  # stable
+    assert first["path"] != input_fingerprint(b)["path"]
+    (a / "notes.md").write_text("not read by any reader")
+    assert input_fingerprint(a) == first
+    _write_rgb(a / "L1.png", np.full((H, W, 3), 200, np.uint8))  # same name, other content
+    import os
+    os.utime(a / "L1.png", ns=(1, 1))
+    assert input_fingerprint(a)["digest"] != first["digest"]
+
+
 def test_read_object_detects_formats(tmp_path: Path) -> None:
     ps_folder, _, _ = _make_ps_folder(tmp_path)
     luces, _ = _make_luces(tmp_path)
@@ -209,6 +243,7 @@ def test_read_object_detects_formats(tmp_path: Path) -> None:
     diligent = tmp_path / "ballPNG"
     diligent.mkdir()
     (diligent / "filenames.txt").write_text("001.png\n")
+    assert detect_format(diligent) == "diligent"  # uncalibrated: filenames.txt alone
     (diligent / "light_directions.txt").write_text("0 0 1\n")
     assert detect_format(ps_folder) == "ps_folder"
     assert detect_format(luces) == "luces"

@@ -65,7 +65,7 @@ def test_known_names_and_repo_ids_resolve_from_the_offline_cache(cache, tmp_path
     torch.manual_seed(0)
     src = GeometryBranch.from_preset("micro")
     snapshot = lay_out_cache(cache, "facebook/VGGT-1B", {"model.pt": _vggt_file(src, tmp_path)})
-    for name in ("vggt-1b", "facebook/VGGT-1B", "facebook/VGGT-1B/model.pt", f"facebook/VGGT-1B@{COMMIT}",
+    for name in ("vggt-1b", "facebook/VGGT-1B", "hf://facebook/VGGT-1B/model.pt", f"facebook/VGGT-1B@{COMMIT}",
                  "hf://facebook/VGGT-1B@main/model.pt"):
         assert resolve_weights(name) == snapshot / "model.pt", name
     assert cached_path("facebook/VGGT-1B", "model.pt") == snapshot / "model.pt"
@@ -87,18 +87,18 @@ def test_from_pretrained_by_repo_id_revision_and_file(cache, tmp_path):
         loaded = GeoUniPS.from_pretrained(name, "micro", **kw)
         assert torch.equal(loaded(images, mask, generator=1), ref), name
     with pytest.raises(ValueError, match="names filename"):
-        resolve_weights("marcotam2002/geounips/ckpt.pytmodel", filename="other.pt")
+        resolve_weights("hf://marcotam2002/geounips/ckpt.pytmodel", filename="other.pt")
 
 
 def test_checksums_are_verified(cache, tmp_path):
     data = _bytes_of({"w": torch.arange(4.0)}, tmp_path, "w.pt")
     good = hashlib.sha256(data).hexdigest()
     snapshot = lay_out_cache(cache, "org/weights", {"w.pt": data})
-    assert resolve_weights("org/weights/w.pt", sha256=good) == snapshot / "w.pt"
+    assert resolve_weights("hf://org/weights/w.pt", sha256=good) == snapshot / "w.pt"
     assert resolve_weights(tmp_path / "w.pt", sha256="SHA256:" + good.upper()) == tmp_path / "w.pt"
     assert sha256_of(tmp_path / "w.pt") == good
     bad = "0" * 64
-    for name in ("org/weights/w.pt", tmp_path / "w.pt"):
+    for name in ("hf://org/weights/w.pt", tmp_path / "w.pt"):
         with pytest.raises(ChecksumMismatchError, match=f"{good} differs from the expected {bad}"):
             resolve_weights(name, sha256=bad)
     with pytest.raises(ChecksumMismatchError, match="w.pt"):
@@ -135,7 +135,8 @@ def test_local_files_folders_and_unknown_names(cache, tmp_path):
     with pytest.raises(WeightsNotFoundError, match="several weight files .*a.safetensors, b.pt"):
         resolve_weights(folder)
     assert resolve_weights(folder, filename="b.pt") == folder / "b.pt"
-    for missing in ("checkpoint/ckpt.pytmodel", "ckpt.pytmodel", "geounip", str(tmp_path / "absent.pt")):
+    for missing in ("checkpoint/ckpt.pytmodel", "ckpt.pytmodel", "geounip", str(tmp_path / "absent.pt"),
+                    "runs/micro/model.safetensors", "org/weights/w.pt"):  # a path with two slashes is a path
         with pytest.raises(WeightsNotFoundError, match="checkpoint not found"):
             resolve_weights(missing)
     with pytest.raises(WeightsNotFoundError, match="not on the Hugging Face Hub.*SDM-UniPS"):

@@ -203,6 +203,14 @@ def test_predict_torch_matches_the_model(micro: GeoUniPS) -> None:
     torch.testing.assert_close(out, ref)
 
 
+def test_predict_torch_refuses_a_non_square_grid_at_the_entrance(micro: GeoUniPS) -> None:
+    predictor = Predictor(micro, pixel_samples=2048)
+    with pytest.raises(ValueError, match=r"square working grid \[B, K, 3, h, h\], got \(1, 3, 3, 32, 40\)"):
+        predictor.predict_torch(torch.rand(1, 3, 3, 32, 40), torch.ones(1, 1, 32, 40))
+    with pytest.raises(ValueError, match="mask must be"):
+        predictor.predict_torch(torch.rand(1, 3, 3, 32, 32), torch.ones(2, 1, 32, 32))
+
+
 def test_scalable_tiles_are_polyphase_and_exact() -> None:
     rng = np.random.default_rng(2)
     images = random_stack(rng, 3, 140, 150, np.float32)

@@ -85,7 +85,23 @@ def test_read_diligent_round_trip(diligent_object: dict) -> None:
     if diligent_object["has_mat"]:
         assert obj.meta["normal_file"] == "Normal_gt.mat"
         np.testing.assert_allclose(obj.normal_gt, diligent_object["normals"], atol=1e-6)
-    assert read_object(diligent_object["folder"]).meta == obj.meta
+    assert read_object(diligent_object["folder"]).meta == {**obj.meta, "format": "diligent"}
+
+
+def test_diligent_folder_without_light_files_keeps_its_ground_truth(diligent_object: dict, caplog) -> None:
+    """What an uncalibrated user has: images, filenames.txt, mask.png, Normal_gt.* -- no light files."""
+    folder = diligent_object["folder"]
+    (folder / "light_directions.txt").unlink()
+    (folder / "light_intensities.txt").unlink()
+    with caplog.at_level("INFO", logger="geoprior.io.datasets"):
+        obj = read_object(folder)
+    assert obj.meta["format"] == "diligent"
+    assert obj.light_dirs is None and obj.light_intensities is None
+    assert [p.name for p in obj.files] == diligent_object["names"]
+    assert obj.normal_gt is not None and obj.meta["normal_file"] in ("Normal_gt.mat", "Normal_gt.png")
+    np.testing.assert_array_equal(obj.mask, diligent_object["mask"])
+    said = caplog.text
+    assert "read as diligent" in said and "GT normals from Normal_gt" in said and "no lights" in said
 
 
 def test_read_diligent_png_gt_uses_diligent_decoding(diligent_object: dict) -> None:

@@ -13,7 +13,7 @@ from __future__ import annotations
 from torch import nn
 
 from ..glc_graft import AGGREGATION_BLOCK, UPSAMPLE_BLOCK, GLCGraft
-from ..grafting import host_for_graft, split_counts
+from ..grafting import build_graft, split_counts
 
 __all__ = ["GraftedSDMUniPS", "graft", "UPSAMPLE_BLOCK", "AGGREGATION_BLOCK"]
 
@@ -42,6 +42,6 @@ def graft(net: nn.Module, branch: nn.Module, *, geometry_resolution: int | tuple
     ``inplace=False`` deep-copies ``net`` first, so the original stays a usable reference. The host's
     ``requires_grad`` flags are left as they are (see :class:`~geoprior_adapters.GraftedNetwork`).
     """
-    return GraftedSDMUniPS(host_for_graft(net, inplace), branch, geometry_resolution=geometry_resolution,
-                           widen_aggregation=widen_aggregation, train_baseline=train_baseline,
-                           input_scaling=input_scaling)
+    return build_graft(GraftedSDMUniPS, net, branch, inplace=inplace,  # type: ignore[return-value]
+                       geometry_resolution=geometry_resolution, input_scaling=input_scaling,
+                       widen_aggregation=widen_aggregation, train_baseline=train_baseline)

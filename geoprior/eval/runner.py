@@ -207,6 +207,10 @@ def evaluate_object(obj: PSObject, method: Method, *, predictor: Predictor | Non
                     seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None) -> ObjectRecord:
     """:func:`run_object` reduced to a record; a failure becomes ``record.error`` instead of raising."""
     record = ObjectRecord(obj.name, method, k, seed)
+    if k is not None and k > obj.num_images:
+        record.error = (f"{k_label(k)} asked, but {obj.name} has {obj.num_images} images; a {k_label(k)} column "
+                        f"would hold a run on all {obj.num_images} (ask for 'all' instead)")
+        return record
     try:
         result = run_object(obj, method, predictor=predictor, k=k, seed=seed, protocol=protocol, prior=prior)
     except Exception as err:  # per-run isolation: the loop goes on, the record says why

@@ -8,6 +8,7 @@ Frames: normals and light directions are x right, y up, z toward the camera (DiL
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import logging
@@ -32,7 +33,9 @@ __all__ = [
     "GT_NORMAL_FILES",
     "PSObject",
     "object_mask",
+    "describe_object",
     "detect_format",
+    "input_fingerprint",
     "read_diligent",
     "read_image_folder",
     "read_luces",
@@ -331,6 +334,7 @@ def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"
     Images in ``filenames.txt`` order (16-bit RGB, /65535); ``light_directions.txt`` [K, 3] as given;
     ``light_intensities.txt`` [K, 3] with columns R, G, B; ``mask.png``. GT normals from ``Normal_gt.mat`` when
     scipy is installed (``normal_source="auto"``/``"mat"``), else ``Normal_gt.png`` decoded as v/128 - 1.
+    Without the light files (an uncalibrated copy) the object is read the same way, with ``light_dirs`` None.
     """
     folder = _require_dir(path)
     list_file = folder / "filenames.txt"
@@ -343,7 +347,8 @@ def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"
             raise FileNotFoundError(f"{file}: listed in {list_file.name} but missing")
     images, bit_depth = _read_stack(files, folder)
     size = images.shape[1:3]
-    light_dirs = _read_matrix(folder / "light_directions.txt", len(files))
+    dirs_file = folder / "light_directions.txt"
+    light_dirs = _read_matrix(dirs_file, len(files)) if dirs_file.is_file() else None
     intensities_file = folder / "light_intensities.txt"
     intensities = _read_matrix(intensities_file, len(files)) if intensities_file.is_file() else None
 
@@ -361,16 +366,17 @@ def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"
     if normal_gt is None and png_file.is_file():
         normal_gt = _read_normal_file(png_file, size, "diligent")
         normal_file = png_file.name
+    mask = _optional_mask(folder / "mask.png", size)
     return PSObject(
         name=folder.name.removesuffix("PNG"),
         images=images,
-        mask=_optional_mask(folder / "mask.png", size),
+        mask=mask,
         normal_gt=normal_gt,
         light_dirs=light_dirs,
         light_intensities=intensities,
         files=files,
         bit_depth=bit_depth,
-        meta={"normal_file": normal_file},
+        meta={"normal_file": normal_file, "mask_source": "mask.png" if mask is not None else None},
     )
 
 
@@ -408,27 +414,61 @@ def read_luces(path: PathLike) -> PSObject:
 
 
 def read_image_folder(path: PathLike) -> PSObject:
-    """Read every image file of a folder (natural sort; mask/normal/preview names excluded) plus an optional
-    ``mask.png``. No GT, no lights."""
+    """Read every image file of a folder (natural sort; mask/normal/preview names excluded), an optional
+    ``mask.png`` and, when present, a GT normal map of :data:`GT_NORMAL_FILES` (a file this reader knows is never
+    dropped). No lights."""
     folder = _require_dir(path)
     files = sorted(
         (p for p in folder.iterdir() if _is_image(p) and p.name.lower() not in _RESERVED_NAMES), key=_natural_key
     )
     _report_unused(folder, files, lambda p: True, "")
     images, bit_depth = _read_stack(files, folder)
+    size = images.shape[1:3]
+    normal_gt, normal_file = read_normal_gt(folder, size)
+    mask, mask_source = object_mask(folder, size, normal_gt)
     return PSObject(
         name=folder.name,
         images=images,
-        mask=_optional_mask(folder / "mask.png", images.shape[1:3]),
+        mask=mask,
+        normal_gt=normal_gt,
         files=files,
         bit_depth=bit_depth,
+        meta={"normal_file": normal_file, "mask_source": mask_source},
     )
 
 
+def describe_object(obj: PSObject, kind: str) -> str:
+    """One line saying which files of an object were read as what, e.g. for ``read_object``'s log."""
+    parts = [f"read as {kind}: {obj.num_images} image(s)"]
+    parts.append(f"mask from {obj.meta.get('mask_source') or 'none'}")
+    parts.append(f"GT normals from {obj.meta.get('normal_file') or 'none'}")
+    parts.append("calibrated lights" if obj.light_dirs is not None else "no lights (uncalibrated)")
+    return f"{obj.name}: " + ", ".join(parts)
+
+
+def input_fingerprint(path: PathLike) -> dict[str, Any]:
+    """A cheap identity of an object folder: its resolved path and a digest of the name, size and modification
+    time of every file at its top level that a reader may take (images and known companions; hidden files and
+    unrelated suffixes are left out). Two folders with the same name but other files differ."""
+    folder = Path(path).resolve()
+    digest = hashlib.sha256()
+    count = 0
+    for entry in sorted(folder.iterdir()):
+        name = entry.name
+        known = name.lower() in _RESERVED_NAMES | _COMPANION_NAMES or entry.suffix.lower() in IMAGE_EXTENSIONS
+        if name.startswith(".") or not known or not entry.is_file():
+            continue
+        info = entry.stat()
+        digest.update(f"{name}\0{info.st_size}\0{info.st_mtime_ns}\n".encode())
+        count += 1
+    return {"path": str(folder), "files": count, "digest": digest.hexdigest()[:16]}
+
+
 def detect_format(path: PathLike) -> Literal["diligent", "luces", "ps_folder", "image_folder"]:
-    """Guess an object folder's format from the files it holds."""
+    """Guess an object folder's format from the files it holds (a DiLiGenT ``filenames.txt`` with or without
+    the light files, LUCES ``led_params.txt``, official ``L*`` images or ``.data``, else a plain image folder)."""
     folder = _require_dir(path)
-    if (folder / "filenames.txt").is_file() and (folder / "light_directions.txt").is_file():
+    if (folder / "filenames.txt").is_file():
         return "diligent"
     if (folder / "led_params.txt").is_file():
         return "luces"
@@ -446,5 +486,7 @@ def read_object(path: PathLike) -> PSObject:
         "image_folder": read_image_folder,
     }
     kind = detect_format(path)
-    _logger.debug("%s: reading as %s", path, kind)
-    return readers[kind](path)
+    obj = readers[kind](path)
+    obj.meta["format"] = kind
+    _logger.info("%s", describe_object(obj, kind))
+    return obj
