@@ -44,7 +44,15 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
                                                                   str(runs / "data" / "test_ortho"): 1}
     rows = table["runs"]
     assert len(rows) == 4 and all(row["note"] == "final" or row["note"].startswith("shipped") for row in rows.values())
-    assert all(0 < mae < 180 for row in rows.values() for mae in row["mean"].values())
+    means = {label.split("=")[0]: row["mean"] for label, row in rows.items()}
+    shipped = means.pop("shipped demo model today")
+    # measured 2026-12-21 (2-step runs on 2 + 2 scenes, one held-out scene per camera): light only 50.9-52.1, random
+    # prior 45.4-48.1, pretrained prior 42.2-43.3 deg; the shipped model 15.43 (K=1) ... 12.67 (K=16). A 2-step run
+    # is nearly untrained: it must stay far from the shipped model, which must reach its own figures.
+    assert shipped["K=1"] == pytest.approx(15.43, abs=3.0) and shipped["K=16"] == pytest.approx(12.67, abs=3.0)
+    for label, mean in means.items():
+        assert all(35.0 <= mae <= 65.0 for mae in mean.values()), (label, mean)
+        assert all(mean[k] > shipped[k] + 20.0 for k in shipped), (label, mean)
     capture = runs / "dual_prior_capture"  # the prior run's copy, continued from step 2 to 3 on four folders
     config = json.loads((capture / "config.json").read_text())
     assert config["steps"] == 3 and config["decay_every_epochs"] == 4 and len(config["data"]) == 4

@@ -74,7 +74,9 @@ def test_geometry_run_learns_and_writes_its_files(pretrained) -> None:
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2, 3]
     assert {"loss_normal", "loss_depth"} <= set(records[0])
-    assert 0.0 < records[-1]["val_mae"] < 180.0
+    # measured 2026-12-21: 123.94 deg after 3 steps from random weights (the averaged normals of a barely trained
+    # pretrainer point away from the camera); band +-8 deg
+    assert records[-1]["val_mae"] == pytest.approx(123.94, abs=8.0)
     torch.testing.assert_close(torch.tensor(records[0]["loss"]),
                                torch.tensor(records[0]["loss_normal"] + records[0]["loss_depth"]))
     before = GeometryPretrainer("micro").geometry.backbone.state_dict()
@@ -185,7 +187,8 @@ def test_ablation_table_reads_finished_and_unfinished_runs(data_root: Path, pret
                                           ("missing", tmp_path / "none")], [1, 2])
     final, partial = result["runs"]["final"]["mean"], result["runs"]["partial"]["mean"]
     assert set(final) == {"K=1", "K=2"} and final == pytest.approx(partial)
-    assert all(0 < v < 180 for v in final.values())
+    # measured 2026-12-21: K=1 51.62, K=2 51.98 deg (one PS step from random weights, seed 2); band +-5 deg
+    assert final["K=1"] == pytest.approx(51.62, abs=5.0) and final["K=2"] == pytest.approx(51.98, abs=5.0)
     assert result["runs"]["missing"]["note"].startswith("not available")
     table = format_table(result)
     assert "| **final** |" in table and "K=2" in table and "step 1 of 1" in table
