@@ -44,14 +44,8 @@ from geoprior.eval.runner import (
 )
 from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
 from geoprior.io.datasets import PSObject, read_object
-from geoprior.io.images import (
-    write_error_map,
-    write_mask,
-    write_normal_exr,
-    write_normal_npy,
-    write_normal_png,
-    write_tiled_preview,
-)
+from geoprior.io.images import write_error_map, write_tiled_preview
+from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
 from geoprior.models import GeoUniPS, infer_preset, list_presets, match_presets
 from geoprior.models.pretrained import closest_preset, problem_summary, read_geounips_state_dict
 from geoprior.precision import PRECISIONS
@@ -222,6 +216,7 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
             "max_res": predictor.max_res, "tile_size": predictor.tile_size, "dtype": args.dtype,
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
+            "frame": layout_frame(args.layout, args.frame), "layout": args.layout,
             **({"refine_shading": True} if args.refine_shading else {}), **source}  # absent: older results match
 
 
@@ -274,14 +269,9 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
                         protocol=args.protocol, refine_shading=args.refine_shading)
     with staging_folder(dest) as tmp:
-        written = [write_normal_png(tmp / "normal.png", result.normals, 8, mask=result.mask).name]
-        if "png16" in args.format:
-            written.append(write_normal_png(tmp / "normal16.png", result.normals, 16, mask=result.mask).name)
-        if "exr" in args.format:
-            written.append(write_normal_exr(tmp / "normal.exr", result.normals, mask=result.mask).name)
-        if "npy" in args.format:
-            written.append(write_normal_npy(tmp / "normal.npy", result.normals, mask=result.mask).name)
-        written.append(write_mask(tmp / "mask.png", result.mask).name)
+        written = write_layout(tmp, name, result.normals, result.mask, layout=args.layout, frame=args.frame,
+                               formats=args.format, albedo=getattr(result, "albedo", None), root=out,
+                               overwrite=replace)
         if result.error is not None:
             written.append(write_error_map(tmp / "error.png", result.error, 90.0, mask=result.eval_mask).name)
             written.append(write_error_map(tmp / "error30.png", result.error, 30.0, mask=result.eval_mask).name)
@@ -308,6 +298,8 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "scalable": predictor.scalable,
             "pixel_samples": predictor.pixel_samples,
             **source,
+            "frame": settings["frame"],
+            "layout": args.layout,
             "settings": settings,
             "shading_refinement": _refinement_record(result.refinement),
             "surface": {k: surface_record[k] for k in ("method", "iterations", "energy", "time_s")}
@@ -338,7 +330,7 @@ def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Name
                                       back_facing="clamp")  # network normals: tilt the few back-facing ones
     mean = obj.images[result.indices].mean(axis=0)
     colors = mean / (float(mean.max()) or 1.0)
-    names = write_surface_outputs(folder, surface, colors, obj=args.obj)
+    names = write_surface_outputs(folder, surface, colors, obj=args.obj, frame=layout_frame(args.layout, args.frame))
     return {**surface.to_json(), "outputs": names}
 
 
@@ -380,6 +372,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     if args.refine_shading and args.max_images is not None and args.max_images < MIN_REFINE_IMAGES:
         raise CLIError(f"--refine-shading needs at least {MIN_REFINE_IMAGES} images, got --max-images "
                        f"{args.max_images}")
+    layout_frame(args.layout, args.frame)  # a frame the layout's tool cannot read is refused before anything runs
     objects = find_objects(args.input)
     out = _prepare_output(Path(args.output))
     if "exr" in args.format:
@@ -650,7 +643,8 @@ def _model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None
 
 def _register_plugins(subparsers: argparse._SubParsersAction) -> None:
     for name, module_name in (("render", "geoprior.render.cli"), ("train", "geoprior.train.cli"),
-                              ("demo", "geoprior.demo"), ("integrate", "geoprior.surface.cli")):
+                              ("demo", "geoprior.demo"), ("integrate", "geoprior.surface.cli"),
+                              ("report", "geoprior.report")):
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as err:
@@ -690,6 +684,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refine the network's normals with the images' shading, with no light information (6+ "
                         "images; for one distant light per image, as in a dark room: it hurts under room or "
                         "environment lighting; see docs/demo_model.md)")
+    p.add_argument("--frame", choices=("diligent", "opengl", "opencv"), default=None,
+                   help="camera frame of the normals and meshes written (default: the layout's; diligent = opengl: "
+                        "x right, y up, z toward the camera; opencv: x right, y down, z forward)")
+    p.add_argument("--layout", choices=tuple(LAYOUTS), default="ours",
+                   help="file names and encodings: ours (default), meshroom (<object>_normals.png 16-bit, ...), "
+                        "rnb-neus2 (OUTPUT/normal|mask|albedo/<object>.png); see README 'Outputs'")
     p.add_argument("--surface", action="store_true",
                    help="also integrate each normal map: depth.npy/.exr/.png, mesh.ply, preview.png, surface.json")
     from geoprior.surface.cli import add_surface_options

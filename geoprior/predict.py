@@ -258,6 +258,13 @@ class Prediction:
     time_s: float
     extras: dict = field(default_factory=dict)
 
+    def normals_in(self, frame: str) -> np.ndarray:
+        """``normals`` [H, W, 3] in camera frame ``frame`` ("diligent" = "opengl", or "opencv": x right, y down,
+        z forward), through :func:`geoprior.frames.convert_normals`; 0 stays 0."""
+        from geoprior.frames import convert_normals
+
+        return convert_normals(self.normals, "diligent", frame)
+
     def surface(self, camera=None, method: str = "bini", **kwargs):
         """Integrate these normals over ``mask``: ``geoprior.surface.integrate(normals, mask, camera, method, ...)``
         -> :class:`geoprior.surface.Surface` (then ``.write_mesh("mesh.ply")``). Back-facing network normals are

@@ -151,7 +151,9 @@ def test_normal_png_official_encoding(tmp_path: Path, bits: int) -> None:
     top = 2**bits - 1
     assert raw.dtype == (np.uint8 if bits == 8 else np.uint16)
     np.testing.assert_array_equal(raw[mask], np.rint(top * (1 + normals[mask]) / 2))
-    assert not raw[~mask].any()  # zeros outside the mask
+    assert (raw[~mask] == round(top / 2)).all()  # the encoded zero vector (128 / 32768) outside the mask
+    black = write_normal_png(tmp_path / "black.png", normals, bits, mask=mask, background="black")
+    assert not cv2.imread(str(black), cv2.IMREAD_UNCHANGED)[~mask].any()
     decoded = read_normal_map(path)
     assert not decoded[~mask].any()
     max_err = 0.5 if bits == 8 else 0.01  # quantisation: half a level of 2/top per component

@@ -245,8 +245,9 @@ def test_integrate_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[
     status, stdout, stderr = run_cli(capsys, "integrate", normals_png, "-o", out, "--method", "bini", "--k", "2",
                                      "--focal", "600", "--obj")
     assert status == 0, stderr
-    names = {"depth.npy", "depth.exr", "depth.png", "mesh.ply", "mesh.obj", "preview.png", "surface.json"}
+    names = {"depth.npy", "depth.exr", "depth.png", "K.txt", "mesh.ply", "mesh.obj", "preview.png", "surface.json"}
     assert {p.name for p in out.iterdir()} == names
+    np.testing.assert_array_equal(np.loadtxt(out / "K.txt"), [[600, 0, 23.5], [0, 600, 23.5], [0, 0, 1]])
     record = json.loads((out / "surface.json").read_text())
     assert record["method"] == "bini" and record["camera"]["type"] == "perspective" and record["camera"]["fx"] == 600
     assert record["iterations"] >= 1 and record["energy"] >= 0 and record["time_s"] > 0

@@ -7,8 +7,11 @@ use OpenCV's own codec. Every failure raises ``FileNotFoundError`` or ``ValueErr
 Writers go through :func:`geoprior.io.atomic.atomic_write`: a unique temporary file in the destination folder,
 fsync-ed and published whole (mode from the umask), never replacing an existing file unless ``overwrite=True``.
 
-Normal maps use the UniPS-family convention: x right, y up, z toward the camera; files store RGB = (n_x, n_y, n_z)
-encoded as ``max * (1 + n) / 2`` with 0 (black) where there is no normal.
+Normal maps use the UniPS-family convention: files store RGB = (n_x, n_y, n_z) encoded as ``max * (1 + n) / 2``.
+In memory normals are in geoprior's frame (x right, y up, z toward the camera); the writers take the ``frame`` a
+file is written in (:mod:`geoprior.frames`) and record it in the EXR header (attribute ``normal_frame``), and
+:func:`read_normals` converts back. Backgrounds: the encoded zero vector in PNGs (128 / 32768, what the Meshroom
+photometric-stereo nodes write; ``background="black"`` writes 0), 0 in float files; the mask goes beside them.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from typing import Literal, NamedTuple
 import cv2
 import numpy as np
 
+from geoprior.frames import FRAMES, Frame, convert_normals
 from geoprior.io.atomic import atomic_write
 
 __all__ = [
@@ -30,6 +34,7 @@ __all__ = [
     "RGB2GRAY_WEIGHTS",
     "ImageData",
     "MaskData",
+    "NormalMap",
     "decode_normal_map",
     "encode_normal_map",
     "read_image",
@@ -37,7 +42,10 @@ __all__ = [
     "read_mask",
     "read_mask_with_source",
     "read_normal_map",
+    "read_normals",
+    "write_albedo",
     "write_error_map",
+    "write_exr",
     "write_mask",
     "write_normal_exr",
     "write_normal_npy",
@@ -66,11 +74,14 @@ class ImageData(NamedTuple):
     pixels: [H, W, 3] RGB; uint8/uint16 from :func:`read_image_native`, float32 from :func:`read_image`.
     bit_depth: 8 or 16 for integer files, 32 for float (EXR/HDR/float TIFF) files.
     alpha: [H, W] bool (alpha > 0) if the file has an alpha channel, else None.
+    channels: how many channels the file stores (1 grey ... 4 RGBA); layout: which ones were read, in words.
     """
 
     pixels: np.ndarray
     bit_depth: int
     alpha: np.ndarray | None
+    channels: int = 3
+    layout: str = ""
 
 
 # ----------------------------------------------------------------------------------------------------- readers
@@ -91,24 +102,47 @@ def _import_openexr(path: Path):
     return OpenEXR
 
 
-def _read_exr(path: Path) -> np.ndarray:
-    """EXR -> float32 [H, W, C] with C in {1, 3, 4} (RGB[A] order)."""
+#: EXR channel triples read as a colour or vector image, in order of preference; a layer prefix ("N.X") is allowed.
+_EXR_TRIPLES = (("R", "G", "B"), ("X", "Y", "Z"))
+#: EXR header attribute holding the camera frame of a normal map (written by :func:`write_normal_exr`).
+EXR_FRAME_ATTRIBUTE = "normal_frame"
+
+
+def _exr_triple(channels: dict[str, np.ndarray]) -> tuple[list[str], str] | None:
+    """The names of three channels forming R,G,B or X,Y,Z (optionally under one layer prefix), or None."""
+    for triple in _EXR_TRIPLES:
+        if all(c in channels for c in triple):
+            return list(triple), ""
+    for triple in _EXR_TRIPLES:
+        prefixes = {name[: -len(triple[0])] for name in channels if name.endswith("." + triple[0])}
+        for prefix in sorted(prefixes):
+            if all(prefix + c in channels for c in triple):
+                return [prefix + c for c in triple], prefix
+    return None
+
+
+def _read_exr(path: Path) -> tuple[np.ndarray, str, dict]:
+    """EXR -> (float32 [H, W, C] with C in {1, 2, 3, 4} (RGB[A] / XYZ order), which channels were read, header)."""
     openexr = _import_openexr(path)
     try:
         with openexr.File(str(path), separate_channels=True) as exr_file:
             channels = {name: np.asarray(ch.pixels, dtype=np.float32) for name, ch in exr_file.channels().items()}
+            header = dict(exr_file.header())
     except Exception as err:  # the binding raises plain RuntimeError/Exception on corrupt files
         raise ValueError(f"{path}: unreadable or corrupt EXR ({err})") from err
-    names = [c for c in ("R", "G", "B") if c in channels]
-    if len(names) == 3:
-        planes = [channels[c] for c in ("R", "G", "B")] + ([channels["A"]] if "A" in channels else [])
+    triple = _exr_triple(channels)
+    if triple is not None:
+        names, prefix = triple
+        if prefix + "A" in channels:
+            names.append(prefix + "A")
     elif "Y" in channels:
-        planes = [channels["Y"]] + ([channels["A"]] if "A" in channels else [])
+        names = ["Y"] + (["A"] if "A" in channels else [])
     elif len(channels) == 1:
-        planes = list(channels.values())
+        names = list(channels)
     else:
-        raise ValueError(f"{path}: EXR channels {sorted(channels)} are not R,G,B[,A] or Y[,A]")
-    return np.stack(planes, axis=-1)
+        raise ValueError(f"{path}: EXR channels {sorted(channels)} are not R,G,B[,A], X,Y,Z or Y[,A]")
+    layout = f"EXR channels {', '.join(names)}"
+    return np.stack([channels[c] for c in names], axis=-1), layout, header
 
 
 def _to_rgb(raw: np.ndarray, path: Path, *, bgr: bool) -> tuple[np.ndarray, np.ndarray | None]:
@@ -126,21 +160,30 @@ def _to_rgb(raw: np.ndarray, path: Path, *, bgr: bool) -> tuple[np.ndarray, np.n
     return np.ascontiguousarray(rgb), alpha
 
 
-def read_image_native(path: PathLike, *, allow_black: bool = False) -> ImageData:
+def read_image_native(path: PathLike, *, allow_black: bool = False, allow_nonfinite: bool = False) -> ImageData:
     """Read an image in its stored type: pixels [H, W, 3] RGB uint8, uint16 or float32 (float files unscaled).
 
-    Grayscale files are repeated to 3 channels; an alpha channel becomes ``alpha`` (alpha > 0).
+    Grayscale files are repeated to 3 channels; an alpha channel becomes ``alpha`` (alpha > 0). EXR files: channels
+    R, G, B or X, Y, Z (optionally under one layer prefix), else Y.
     Raises FileNotFoundError if missing, ValueError if unreadable/corrupt, of an unsupported type, holding
-    NaN/Inf, or all black (unless ``allow_black``).
+    NaN/Inf (unless ``allow_nonfinite``), or all black (unless ``allow_black``).
     """
-    path = Path(path)
+    return _read_native(Path(path), allow_black=allow_black, allow_nonfinite=allow_nonfinite)[0]
+
+
+def _read_native(path: Path, *, allow_black: bool, allow_nonfinite: bool) -> tuple[ImageData, dict]:
+    """:func:`read_image_native` and the EXR header (empty for other files)."""
     _check_file(path)
+    header: dict = {}
     if path.suffix.lower() == ".exr":
-        raw, bgr = _read_exr(path), False
+        raw, layout, header = _read_exr(path)
+        bgr = False
     else:
         raw, bgr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED), True
         if raw is None:
             raise ValueError(f"{path}: unreadable or corrupt image (OpenCV could not decode it)")
+        count = 1 if raw.ndim == 2 else raw.shape[2]
+        layout = {1: "1 channel (grey)", 2: "grey + alpha", 3: "B, G, R", 4: "B, G, R, A"}.get(count, f"{count} ch")
     if raw.dtype in _INT_BITS:
         bit_depth = _INT_BITS[raw.dtype]
     elif raw.dtype in (np.float32, np.float16, np.float64):
@@ -148,12 +191,13 @@ def read_image_native(path: PathLike, *, allow_black: bool = False) -> ImageData
         bit_depth = 32
     else:
         raise ValueError(f"{path}: unsupported pixel type {raw.dtype} (expected uint8, uint16 or float)")
+    channels = 1 if raw.ndim == 2 else raw.shape[2]
     pixels, alpha = _to_rgb(raw, path, bgr=bgr)
-    if bit_depth == 32 and not np.isfinite(pixels).all():
+    if bit_depth == 32 and not allow_nonfinite and not np.isfinite(pixels).all():
         raise ValueError(f"{path}: float image holds {int((~np.isfinite(pixels)).sum())} NaN/Inf values")
-    if not allow_black and not pixels.any():
+    if not allow_black and not np.nan_to_num(pixels).any():
         raise ValueError(f"{path}: image is all black (every pixel is 0)")
-    return ImageData(pixels, bit_depth, alpha)
+    return ImageData(pixels, bit_depth, alpha, channels, layout), header
 
 
 def read_image(path: PathLike, *, allow_black: bool = False) -> ImageData:
@@ -164,7 +208,7 @@ def read_image(path: PathLike, *, allow_black: bool = False) -> ImageData:
     pixels = native.pixels.astype(np.float32)
     if native.bit_depth != 32:
         pixels /= np.float32(2**native.bit_depth - 1)
-    return ImageData(pixels, native.bit_depth, native.alpha)
+    return native._replace(pixels=pixels)
 
 
 class MaskData(NamedTuple):
@@ -250,6 +294,127 @@ def read_normal_map(path: PathLike, encoding: Literal["unit", "diligent"] = "uni
     return decode_normal_map(image.pixels, image.bit_depth, encoding)
 
 
+class NormalMap(NamedTuple):
+    """A normal map read by :func:`read_normals`.
+
+    normals: [H, W, 3] float32 in geoprior's frame (x right, y up, z toward the camera); 0 (or NaN/Inf, as stored)
+    where the file holds no normal. frame: the file's frame; frame_source: where that came from; layout: what was
+    read (file type, channels, encoding), for logs.
+    """
+
+    normals: np.ndarray
+    frame: str
+    frame_source: str
+    layout: str
+
+
+#: Normal files geoprior writes whose frame is recorded in a result.json / surface.json beside them.
+_SIDECARS = ("result.json", "surface.json")
+NormalEncoding = Literal["offset", "signed", "diligent"]
+
+
+def _sidecar_frame(path: Path) -> tuple[str, str] | None:
+    """(frame, source) from a result.json / surface.json beside ``path`` that lists it among its outputs."""
+    import json
+
+    for name in _SIDECARS:
+        try:
+            record = json.loads((path.parent / name).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(record, dict) and isinstance(record.get("frame"), str) and path.name in record.get("outputs", []):
+            return record["frame"], f"{path.parent / name}"
+    return None
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    _check_file(path)
+    try:
+        normals = np.load(path, allow_pickle=False)
+    except Exception as err:  # numpy raises ValueError / OSError / EOFError on broken files
+        raise ValueError(f"{path}: unreadable .npy file ({err})") from None
+    if normals.ndim != 3 or normals.shape[2] != 3 or not np.issubdtype(normals.dtype, np.floating):
+        raise ValueError(f"{path}: expected a float array [H, W, 3], got {normals.dtype} {normals.shape}")
+    return normals.astype(np.float32, copy=False)
+
+
+def _warn_if_offset(normals: np.ndarray, valid: np.ndarray, path: Path) -> None:
+    """Warn when float normals look stored as (n + 1) / 2: every component in [0, 1] and 2 v - 1 of unit length."""
+    values = normals[valid].astype(np.float64)
+    if len(values) < 3 or values.min() < 0 or values.max() > 1:
+        return
+    as_is = np.median(np.abs(np.linalg.norm(values, axis=1) - 1))
+    shifted = np.median(np.abs(np.linalg.norm(2 * values - 1, axis=1) - 1))
+    if shifted < 0.02 and as_is > 0.05:
+        _logger.warning(
+            "%s: these float normals look stored as (n + 1) / 2 (every component in [0, 1], and 2 v - 1 has unit "
+            "length, median off by %.3g); they are read as n itself and renormalised, which tilts every normal. "
+            "Pass encoding='offset' (CLI: --encoding offset) to read them as (n + 1) / 2, or store n itself",
+            path, shifted)
+
+
+def read_normals(
+    path: PathLike,
+    *,
+    frame: Frame | None = None,
+    default_frame: Frame = "diligent",
+    encoding: NormalEncoding | None = None,
+    mask: np.ndarray | None = None,
+) -> NormalMap:
+    """Read a normal map (8/16-bit PNG/TIFF, EXR, float32 ``.npy``) into geoprior's frame -> :class:`NormalMap`.
+
+    encoding: "offset" (the file holds (n + 1) / 2, scaled to the integer maximum: the default for PNG/TIFF),
+    "signed" (the file holds n: the default for float files), "diligent" (8-bit ``v / 128 - 1``).
+    frame: the file's frame. A frame recorded with the file (the EXR header's ``normal_frame``, or the
+    result.json / surface.json beside a file geoprior wrote) is used when ``frame`` is None and must agree with
+    it otherwise; without either, ``default_frame``. EXR channels R, G, B or X, Y, Z are the vector's components.
+    mask [H, W] bool: non-finite values outside it are background (0). One-channel images are refused; float
+    normals that look stored as (n + 1) / 2 give a warning saying how to read them.
+    """
+    path = Path(path)
+    if frame is not None and frame not in FRAMES:
+        raise ValueError(f"unknown camera frame {frame!r}; known: {', '.join(FRAMES)}")
+    header: dict = {}
+    if path.suffix.lower() == ".npy":
+        normals, is_float, layout = _load_npy(path), True, "float .npy [H, W, 3]"
+    else:
+        image, header = _read_native(path, allow_black=True, allow_nonfinite=True)
+        if image.channels < 3:
+            raise ValueError(f"{path}: a normal map needs three channels (x, y, z); this file has {image.layout} "
+                             "(a depth map or a mask?)")
+        normals, is_float, layout = image.pixels, image.bit_depth == 32, image.layout
+        if not is_float:
+            if encoding == "signed":
+                raise ValueError(f"{path}: encoding 'signed' is for float files; integer files hold (n + 1) / 2")
+            normals = decode_normal_map(normals, image.bit_depth, "diligent" if encoding == "diligent" else "unit")
+            layout += f", {image.bit_depth}-bit, " + ("v / 128 - 1" if encoding == "diligent" else "(n + 1) / 2")
+    if is_float:
+        if encoding == "diligent":
+            raise ValueError(f"{path}: encoding 'diligent' is for 8-bit files")
+        finite = np.isfinite(normals).all(axis=2)
+        if mask is not None and np.shape(mask) != normals.shape[:2]:
+            mask = None  # a mask of another size is refused by the caller, naming both files
+        if mask is not None:
+            mask = np.asarray(mask, dtype=bool)
+            normals = np.where((finite | mask)[:, :, None], normals, np.float32(0.0))  # background outside
+        if encoding == "offset":
+            normals = np.where(np.any(normals != 0, axis=2, keepdims=True), 2 * normals - 1, normals)
+            layout += ", (n + 1) / 2"
+        else:
+            _warn_if_offset(normals, finite & np.any(normals != 0, axis=2) & (True if mask is None else mask), path)
+            layout += ", n as stored"
+    recorded = header.get(EXR_FRAME_ATTRIBUTE)
+    found = (str(recorded.decode() if isinstance(recorded, bytes) else recorded), f"{path} (EXR header)") \
+        if recorded is not None else _sidecar_frame(path)
+    if found is not None and found[0] not in FRAMES:
+        raise ValueError(f"{found[1]}: unknown camera frame {found[0]!r}")
+    if found is not None and frame is not None and found[0] != frame:
+        raise ValueError(f"{path}: the file is in the {found[0]!r} frame (recorded in {found[1]}), not {frame!r}")
+    used, source = found if found is not None else (frame or default_frame, "given" if frame else "default")
+    _logger.info("%s: read %s, %s frame (%s)", path, layout, used, source)
+    return NormalMap(convert_normals(np.asarray(normals, np.float32), used, "diligent"), used, source, layout)
+
+
 # ----------------------------------------------------------------------------------------------------- writers
 
 
@@ -280,51 +445,72 @@ def _normals_and_mask(normals: np.ndarray, mask: np.ndarray | None) -> tuple[np.
     return normals, mask & finite
 
 
-def encode_normal_map(normals: np.ndarray, mask: np.ndarray | None = None, *, bits: int = 8) -> np.ndarray:
-    """Unit normals [H, W, 3] -> uint8/uint16 RGB [H, W, 3] = round(max * (1 + n) / 2), 0 outside ``mask``.
+Background = Literal["zero", "black"]
 
-    ``mask`` [H, W] bool defaults to the pixels with a non-zero normal.
+
+def encode_normal_map(normals: np.ndarray, mask: np.ndarray | None = None, *, bits: int = 8,
+                      background: Background = "black") -> np.ndarray:
+    """Unit normals [H, W, 3] -> uint8/uint16 RGB [H, W, 3] = round(max * (1 + n) / 2).
+
+    Outside ``mask`` ([H, W] bool, default: the pixels with a non-zero normal): 0 (``background="black"``) or the
+    encoded zero vector round(max / 2) = 128 / 32768 (``"zero"``). Both decode to "no normal".
     """
     if bits not in (8, 16):
         raise ValueError(f"bits must be 8 or 16, got {bits}")
+    if background not in ("zero", "black"):
+        raise ValueError(f"background must be 'zero' or 'black', got {background!r}")
     normals, mask = _normals_and_mask(normals, mask)
     top = 2**bits - 1
     encoded = np.clip(np.rint(top * (1 + normals) / 2), 0, top).astype(np.uint8 if bits == 8 else np.uint16)
-    encoded[~mask] = 0
+    encoded[~mask] = np.rint(top / 2) if background == "zero" else 0
     return encoded
 
 
 def write_normal_png(
-    path: PathLike, normals: np.ndarray, bits: int = 8, *, mask: np.ndarray | None = None, overwrite: bool = False
+    path: PathLike, normals: np.ndarray, bits: int = 8, *, mask: np.ndarray | None = None, frame: Frame = "diligent",
+    background: Background = "zero", overwrite: bool = False
 ) -> Path:
-    """Write normals [H, W, 3] as an 8- or 16-bit PNG (file RGB = n_x, n_y, n_z; see :func:`encode_normal_map`)."""
-    encoded = encode_normal_map(normals, mask, bits=bits)
+    """Write normals [H, W, 3] (geoprior's frame) as an 8- or 16-bit PNG in ``frame`` (file RGB = n_x, n_y, n_z;
+    background: the encoded zero vector, or 0 with ``background="black"``; see :func:`encode_normal_map`)."""
+    encoded = encode_normal_map(convert_normals(np.asarray(normals, np.float32), "diligent", frame), mask,
+                                bits=bits, background=background)
     return atomic_write(path, _cv2_write(np.ascontiguousarray(encoded[:, :, ::-1]), path), overwrite=overwrite)
 
 
 def write_normal_exr(
-    path: PathLike, normals: np.ndarray, *, mask: np.ndarray | None = None, overwrite: bool = False
+    path: PathLike, normals: np.ndarray, *, mask: np.ndarray | None = None, frame: Frame = "diligent",
+    overwrite: bool = False
 ) -> Path:
-    """Write normals [H, W, 3] as a float32 EXR with channels R, G, B = n_x, n_y, n_z (0 outside ``mask``).
-    Needs the OpenEXR package."""
-    openexr = _import_openexr(Path(path))
-    normals, mask = _normals_and_mask(normals, mask)
+    """Write normals [H, W, 3] (geoprior's frame) as a float32 EXR in ``frame``: channels R, G, B = n_x, n_y, n_z,
+    0 outside ``mask``, the frame in the header attribute ``normal_frame``. Needs the OpenEXR package."""
+    _import_openexr(Path(path))
+    normals, mask = _normals_and_mask(convert_normals(np.asarray(normals, np.float32), "diligent", frame), mask)
     normals = np.where(mask[:, :, None], normals, np.float32(0.0))
-    channels = {name: np.ascontiguousarray(normals[:, :, i]) for i, name in enumerate("RGB")}
-    header = {"compression": openexr.ZIP_COMPRESSION, "type": openexr.scanlineimage}
+    return write_exr(path, {name: normals[:, :, i] for i, name in enumerate("RGB")},
+                     attributes={EXR_FRAME_ATTRIBUTE: frame}, overwrite=overwrite)
+
+
+def write_exr(path: PathLike, channels: dict[str, np.ndarray], *, attributes: dict[str, str] | None = None,
+              overwrite: bool = False) -> Path:
+    """Write float32 planes [H, W] named by ``channels`` as a ZIP-compressed scanline EXR (extra string header
+    ``attributes``), atomically. Needs the OpenEXR package."""
+    openexr = _import_openexr(Path(path))
+    planes = {name: np.ascontiguousarray(plane, dtype=np.float32) for name, plane in channels.items()}
+    header = {"compression": openexr.ZIP_COMPRESSION, "type": openexr.scanlineimage, **(attributes or {})}
 
     def write(tmp: Path) -> None:
-        with openexr.File(header, channels) as exr_file:
+        with openexr.File(header, planes) as exr_file:
             exr_file.write(str(tmp))
 
     return atomic_write(path, write, overwrite=overwrite)
 
 
 def write_normal_npy(
-    path: PathLike, normals: np.ndarray, *, mask: np.ndarray | None = None, overwrite: bool = False
+    path: PathLike, normals: np.ndarray, *, mask: np.ndarray | None = None, frame: Frame = "diligent",
+    overwrite: bool = False
 ) -> Path:
-    """Write normals as a float32 ``.npy`` array [H, W, 3] (0 outside ``mask``)."""
-    normals, mask = _normals_and_mask(normals, mask)
+    """Write normals (geoprior's frame) as a float32 ``.npy`` array [H, W, 3] in ``frame`` (0 outside ``mask``)."""
+    normals, mask = _normals_and_mask(convert_normals(np.asarray(normals, np.float32), "diligent", frame), mask)
     normals = np.where(mask[:, :, None], normals, np.float32(0.0))
 
     def write(tmp: Path) -> None:
@@ -340,6 +526,38 @@ def write_mask(path: PathLike, mask: np.ndarray, *, overwrite: bool = False) -> 
     if mask.ndim != 2:
         raise ValueError(f"mask must be [H, W], got {mask.shape}")
     return atomic_write(path, _cv2_write(np.where(mask, 255, 0).astype(np.uint8), path), overwrite=overwrite)
+
+
+def write_albedo(
+    path: PathLike, albedo: np.ndarray, mask: np.ndarray | None = None, *, bits: int = 8, overwrite: bool = False
+) -> Path:
+    """Write a linear albedo [H, W, 3] (or [H, W]) float map by suffix, 0 outside ``mask`` [H, W] bool.
+
+    ``.png``: 8- or 16-bit (``bits``), round(max * clip(albedo, 0, 1)), linear (no sRGB curve); ``.exr``: float32
+    R, G, B as given (linear, unclipped; needs OpenEXR). NaN/Inf count as background.
+    """
+    albedo = np.asarray(albedo, dtype=np.float32)
+    if albedo.ndim == 2:
+        albedo = np.repeat(albedo[:, :, None], 3, axis=2)
+    if albedo.ndim != 3 or albedo.shape[2] != 3:
+        raise ValueError(f"albedo must be [H, W, 3] or [H, W], got {albedo.shape}")
+    keep = np.isfinite(albedo).all(axis=2)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != albedo.shape[:2]:
+            raise ValueError(f"mask shape {mask.shape} does not match albedo {albedo.shape[:2]}")
+        keep &= mask
+    albedo = np.where(keep[:, :, None], albedo, np.float32(0.0))
+    suffix = Path(path).suffix.lower()
+    if suffix == ".exr":
+        return write_exr(path, {name: albedo[:, :, i] for i, name in enumerate("RGB")}, overwrite=overwrite)
+    if suffix != ".png":
+        raise ValueError(f"{path}: albedo files must end in .png or .exr")
+    if bits not in (8, 16):
+        raise ValueError(f"bits must be 8 or 16, got {bits}")
+    top = 2**bits - 1
+    levels = np.rint(top * np.clip(albedo, 0, 1)).astype(np.uint8 if bits == 8 else np.uint16)
+    return atomic_write(path, _cv2_write(np.ascontiguousarray(levels[:, :, ::-1]), path), overwrite=overwrite)
 
 
 def write_error_map(

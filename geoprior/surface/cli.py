@@ -1,35 +1,44 @@
 """``geoprior integrate`` (a plugin of :mod:`geoprior.cli`) and the surface options/outputs that ``predict --surface``
-shares: OUT/depth.npy, depth.exr, depth.png, mesh.ply (and mesh.obj with --obj), preview.png, surface.json."""
+shares: OUT/depth.npy, depth.exr, depth.png, K.txt (perspective), mesh.ply (and mesh.obj with --obj), preview.png,
+surface.json. Depth is along the optical axis whatever the frame; mesh vertices and normals are in ``--frame``
+(with ``opencv``, a perspective mesh's vertices are exactly K's pinhole back-projection of depth.npy)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
-from geoprior.io.images import read_mask, read_normal_map
+from geoprior.frames import FRAMES
+from geoprior.io.atomic import _publish_file, atomic_write_text
+from geoprior.io.images import read_image, read_mask, read_normals
 from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
 from geoprior.surface.integrate import METHODS, Surface, integrate
-from geoprior.surface.linear import ConvergenceError
+from geoprior.surface.linear import ConvergenceError, import_scipy
 from geoprior.surface.writers import (
     depth_png_levels,
     write_depth_exr,
     write_depth_npy,
     write_depth_png,
+    write_intrinsics,
     write_mesh_obj,
     write_mesh_ply,
     write_preview,
 )
 
-__all__ = ["add_surface_options", "camera_from_args", "integrate_with_progress", "read_normals_file", "register",
+__all__ = ["SURFACE_FILES", "add_surface_options", "camera_from_args", "integrate_with_progress", "register",
            "write_surface_outputs"]
 
 SURFACE_FILES = ("depth.npy", "depth.exr", "depth.png", "mesh.ply", "preview.png", "surface.json")
+#: Files written only with some options (--obj; a perspective camera).
+OPTIONAL_FILES = ("mesh.obj", "K.txt")
 
 
 def add_surface_options(parser: argparse.ArgumentParser, *, method_flag: str = "--method") -> None:
@@ -60,22 +69,6 @@ def camera_from_args(args: argparse.Namespace, shape: tuple[int, int]) -> Camera
     return OrthographicCamera()
 
 
-def read_normals_file(path: str | Path) -> np.ndarray:
-    """A normal map as geoprior writes it: 8/16-bit PNG ((n + 1) / 2 in RGB), EXR or .npy -> float [H, W, 3]."""
-    path = Path(path)
-    if path.suffix.lower() != ".npy":
-        return read_normal_map(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        normals = np.load(path, allow_pickle=False)
-    except Exception as err:  # numpy raises ValueError / OSError / EOFError on broken files
-        raise ValueError(f"{path}: unreadable .npy file ({err})") from None
-    if normals.ndim != 3 or normals.shape[2] != 3 or not np.issubdtype(normals.dtype, np.floating):
-        raise ValueError(f"{path}: expected a float array [H, W, 3], got {normals.dtype} {normals.shape}")
-    return normals
-
-
 def integrate_with_progress(normals: np.ndarray, mask: np.ndarray | None, camera: Camera, args: argparse.Namespace,
                             *, source: str, mask_source: str = "mask", back_facing: str = "error") -> Surface:
     """:func:`integrate` with a progress bar on stderr for the bilateral iterations."""
@@ -101,22 +94,30 @@ def integrate_with_progress(normals: np.ndarray, mask: np.ndarray | None, camera
 
 
 def write_surface_outputs(folder: Path, surface: Surface, colors: np.ndarray | None = None, *, obj: bool = False,
-                          extra: dict[str, Any] | None = None) -> list[str]:
-    """Write the surface files into ``folder`` (normally a temporary one); returns their names."""
+                          extra: dict[str, Any] | None = None, frame: str = "diligent") -> list[str]:
+    """Write the surface files into ``folder`` (normally a temporary one); returns their names.
+
+    Mesh vertices and normals are written in camera frame ``frame``; depth is the same in every frame; a
+    perspective camera's matrix goes to K.txt."""
     mesh = surface.mesh(colors)
     write_depth_npy(folder / "depth.npy", surface)
     write_depth_exr(folder / "depth.exr", surface)
     write_depth_png(folder / "depth.png", surface)
-    write_mesh_ply(folder / "mesh.ply", mesh)
-    names = list(SURFACE_FILES[:4])
+    names = list(SURFACE_FILES[:3])
+    if surface.camera.kind == "perspective":
+        names.append(write_intrinsics(folder / "K.txt", surface.camera).name)
+    write_mesh_ply(folder / "mesh.ply", mesh.in_frame(frame))
+    names.append("mesh.ply")
     if obj:
-        write_mesh_obj(folder / "mesh.obj", mesh)
+        write_mesh_obj(folder / "mesh.obj", mesh.in_frame(frame))
         names.append("mesh.obj")
     write_preview(folder / "preview.png", mesh)
     names += ["preview.png", "surface.json"]
     _, lo, hi = depth_png_levels(surface)
     record = {**surface.to_json(), **(extra or {}),
-              "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces)},
+              "frame": frame,
+              "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces), "colors": mesh.colors is not None,
+                       "frame": frame},
               "depth_png": {"encoding": "0 outside the mask, else 1 + 65534 * (nearness - lo) / (hi - lo)",
                             "nearness": "height" if surface.camera.kind == "orthographic" else "-depth",
                             "lo": lo, "hi": hi},
@@ -125,42 +126,103 @@ def write_surface_outputs(folder: Path, surface: Surface, colors: np.ndarray | N
     return names
 
 
+def _check_output(out: Path, inputs: list[Path], names: list[str], overwrite: bool) -> None:
+    """Refuse, before anything runs or is written, an output folder that is a file, contains an input, or holds
+    files of ours (without --overwrite)."""
+    from geoprior.cli import CLIError
+
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"{out}: output path exists and is not a folder")
+    where = out.resolve()
+    for path in inputs:
+        if path.resolve().is_relative_to(where):
+            raise CLIError(f"{out}: the output folder contains the input {path}; write the surface to another folder "
+                           "(-o), so that no input is replaced")
+    existing = [name for name in names if (out / name).exists()]
+    if existing and not overwrite:
+        raise CLIError(f"{out}: holds {', '.join(existing)} already; pass --overwrite to replace these files "
+                       "(other files in the folder are left alone)")
+
+
+def _publish(tmp: Path, out: Path, names: list[str], overwrite: bool) -> None:
+    """Move the finished files from ``tmp`` (inside ``out``) into ``out``, file by file; with ``overwrite``, files
+    an earlier surface.json listed that this run did not write (mesh.obj, K.txt) are removed, nothing else."""
+    try:
+        earlier = json.loads((out / "surface.json").read_text()).get("outputs", [])
+    except (OSError, ValueError, AttributeError):
+        earlier = []
+    for name in names:
+        _publish_file(tmp / name, out / name, overwrite)
+    for name in set(earlier) & set(OPTIONAL_FILES) - set(names):
+        (out / name).unlink(missing_ok=True)
+
+
 def _cmd_integrate(args: argparse.Namespace) -> int:
     from geoprior.cli import CLIError
 
     try:
+        import_scipy()
         import OpenEXR  # noqa: F401
-    except ImportError:
-        raise CLIError("writing depth.exr needs the OpenEXR package: pip install OpenEXR") from None
+    except ImportError as err:
+        message = str(err) if "scipy" in str(err) else "depth.exr needs the OpenEXR package: pip install OpenEXR"
+        raise CLIError(message) from None
     out = Path(args.output)
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"{out}: output path exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
-        raise CLIError(f"{out}: exists and is not empty; pass --overwrite to replace it")
-    normals = read_normals_file(args.normals)
+    inputs = [Path(p) for p in (args.normals, args.mask, args.colors, args.intrinsics) if p]
+    perspective = bool(args.intrinsics) or args.focal is not None
+    planned = list(SURFACE_FILES) + (["mesh.obj"] if args.obj else []) + (["K.txt"] if perspective else [])
+    _check_output(out, inputs, planned, args.overwrite)
     mask = read_mask(args.mask) if args.mask else None
-    camera = camera_from_args(args, normals.shape[:2])
-    surface = integrate_with_progress(normals, mask, camera, args, source=str(args.normals),
+    normal_map = read_normals(args.normals, frame=args.input_frame, default_frame=args.frame, mask=mask,
+                              encoding=args.encoding)
+    colors = read_image(args.colors, allow_black=True).pixels if args.colors else None
+    camera = camera_from_args(args, normal_map.normals.shape[:2])
+    surface = integrate_with_progress(normal_map.normals, mask, camera, args, source=str(args.normals),
                                       mask_source=str(args.mask) if args.mask else "mask",
                                       back_facing="clamp" if args.clamp_back_facing else "error")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with staging_folder(out) as tmp:
-        extra = {"normals": str(args.normals), "mask": str(args.mask) if args.mask else None}
-        write_surface_outputs(tmp, surface, obj=args.obj, extra=extra)
-        commit_folder(tmp, out, overwrite=args.overwrite)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".geoprior-integrate-"))
+    try:
+        extra = {"normals": str(args.normals), "input_frame": normal_map.frame, "input_read": normal_map.layout,
+                 "mask": str(args.mask) if args.mask else None, "colors": str(args.colors) if args.colors else None}
+        names = write_surface_outputs(tmp, surface, colors, obj=args.obj, extra=extra, frame=args.frame)
+        _publish(tmp, out, names, args.overwrite)
+    except BaseException:
+        if created:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not any(out.iterdir()):
+                os.rmdir(out)
+        raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     print(f"{args.normals}: {surface.method}, {surface.iterations} iteration(s), energy {surface.energy:.4g}, "
-          f"{surface.time_s:.2f} s, {surface.num_components} component(s) -> {out}")
+          f"{surface.time_s:.2f} s, {surface.num_components} component(s), {args.frame} frame -> {out}")
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``geoprior integrate``."""
     p = subparsers.add_parser("integrate", help="normal map -> depth map, mesh and preview")
-    p.add_argument("normals", help="normal map: 8/16-bit PNG ((n + 1) / 2 in RGB = x, y, z), EXR or .npy")
-    p.add_argument("-o", "--output", required=True, help="output folder (depth.*, mesh.ply, preview.png, surface.json)")
-    p.add_argument("--mask", help="mask image (non-zero = object); default: pixels with a non-zero normal")
+    p.add_argument("normals", help="normal map: 8/16-bit PNG ((n + 1) / 2 in RGB = x, y, z), EXR (R,G,B or X,Y,Z) "
+                                   "or .npy")
+    p.add_argument("-o", "--output", required=True,
+                   help="output folder (depth.*, K.txt, mesh.ply, preview.png, surface.json); it must not contain "
+                        "the input")
+    p.add_argument("--mask", help="mask image (non-zero = object); default: pixels with a finite non-zero normal "
+                                  "(non-finite values outside the mask are background)")
+    p.add_argument("--frame", choices=tuple(FRAMES), default="diligent",
+                   help="camera frame of the mesh written, and of the input when it records none (default diligent "
+                        "= opengl: x right, y up, z toward the camera; opencv: x right, y down, z forward)")
+    p.add_argument("--input-frame", choices=tuple(FRAMES), default=None,
+                   help="camera frame of the input normals (default: the one recorded in the file's EXR header or "
+                        "result.json, else --frame)")
+    p.add_argument("--encoding", choices=("offset", "signed", "diligent"), default=None,
+                   help="what the file holds: offset = (n + 1) / 2 (default for PNG), signed = n (default for EXR "
+                        "and .npy), diligent = 8-bit v / 128 - 1")
+    p.add_argument("--colors", help="image whose pixels colour the mesh's vertices (e.g. albedo.png or a photo)")
     add_surface_options(p)
     p.add_argument("--clamp-back-facing", action="store_true",
                    help="tilt normals that face away from the camera to grazing instead of refusing them")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the files this command writes in an existing output folder (nothing else)")
     p.set_defaults(func=_cmd_integrate)

@@ -8,17 +8,19 @@ counter-clockwise seen from the camera, so face normals point toward it, like th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from geoprior.frames import convert_frame
 
 __all__ = ["Mesh", "build_mesh", "geometry_normals"]
 
 
 @dataclass
 class Mesh:
-    """vertices [V, 3] float32 (camera frame: x right, y up, z toward the camera); normals [V, 3] float32 unit;
-    colors [V, 3] uint8 or None; faces [F, 3] int32 (counter-clockwise seen from the camera);
+    """vertices [V, 3] float32 (camera frame ``frame``; geoprior's is x right, y up, z toward the camera); normals
+    [V, 3] float32 unit; colors [V, 3] uint8 or None; faces [F, 3] int32 (counter-clockwise seen from the camera);
     pixels [V, 2] int64 (row, column) of each vertex."""
 
     vertices: np.ndarray
@@ -26,6 +28,13 @@ class Mesh:
     colors: np.ndarray | None
     faces: np.ndarray
     pixels: np.ndarray
+    frame: str = "diligent"
+
+    def in_frame(self, frame: str) -> Mesh:
+        """The same mesh with vertices and normals in camera frame ``frame`` (a rotation: faces keep their
+        winding, still counter-clockwise seen from the camera)."""
+        return replace(self, vertices=convert_frame(self.vertices, self.frame, frame),
+                       normals=convert_frame(self.normals, self.frame, frame), frame=frame)
 
 
 def _colors_u8(colors: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from geoprior.io.atomic import atomic_write
-from geoprior.io.images import _cv2_write, _import_openexr
+from geoprior.io.images import _cv2_write, write_exr
 from geoprior.surface.mesh import Mesh
 
 __all__ = ["depth_png_levels", "render_preview", "write_depth", "write_depth_exr", "write_depth_npy",
-           "write_depth_png", "write_mesh", "write_mesh_obj", "write_mesh_ply", "write_preview"]
+           "write_depth_png", "write_intrinsics", "write_mesh", "write_mesh_obj", "write_mesh_ply", "write_preview"]
 
 PathLike = str | Path
 
@@ -42,15 +42,7 @@ def write_depth_npy(path: PathLike, surface, *, overwrite: bool = False) -> Path
 
 def write_depth_exr(path: PathLike, surface, *, overwrite: bool = False) -> Path:
     """float32 single-channel ("Y") EXR, NaN outside the mask. Needs the OpenEXR package."""
-    openexr = _import_openexr(Path(path))
-    channels = {"Y": np.ascontiguousarray(_depth_array(surface))}
-    header = {"compression": openexr.ZIP_COMPRESSION, "type": openexr.scanlineimage}
-
-    def write(tmp: Path) -> None:
-        with openexr.File(header, channels) as exr_file:
-            exr_file.write(str(tmp))
-
-    return atomic_write(path, write, overwrite=overwrite)
+    return write_exr(path, {"Y": _depth_array(surface)}, overwrite=overwrite)
 
 
 def depth_png_levels(surface) -> tuple[np.ndarray, float, float]:
@@ -85,6 +77,17 @@ def write_depth(path: PathLike, surface, *, overwrite: bool = False) -> Path:
 # ----------------------------------------------------------------------------------------------------- meshes
 
 
+def _frame_words(frame: str) -> str:
+    axes = "x right, y down, z forward" if frame == "opencv" else "x right, y up, z toward the camera"
+    return f"{frame} camera frame ({axes})"
+
+
+def write_intrinsics(path: PathLike, camera, *, overwrite: bool = False) -> Path:
+    """The pinhole matrix K [3, 3] of a perspective camera as text (three rows; :func:`read_intrinsics` reads it)."""
+    text = "\n".join(" ".join(f"{v:.17g}" for v in row) for row in camera.matrix) + "\n"
+    return atomic_write(path, lambda tmp: tmp.write_text(text), overwrite=overwrite)
+
+
 def _ply_bytes(mesh: Mesh) -> bytes:
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if mesh.colors is not None:
@@ -99,7 +102,7 @@ def _ply_bytes(mesh: Mesh) -> bytes:
     faces = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
     faces["n"] = 3
     faces["v"] = mesh.faces
-    header = ["ply", "format binary_little_endian 1.0", "comment geoprior surface mesh (x right, y up, z to camera)",
+    header = ["ply", "format binary_little_endian 1.0", f"comment geoprior surface mesh, {_frame_words(mesh.frame)}",
               f"element vertex {len(vertices)}"]
     types = {"<f4": "float", "u1": "uchar"}
     header += [f"property {types[t]} {name}" for name, t in fields]
@@ -118,7 +121,7 @@ def write_mesh_obj(path: PathLike, mesh: Mesh, *, overwrite: bool = False) -> Pa
 
     def write(tmp: Path) -> None:
         with open(tmp, "w") as handle:
-            handle.write("# geoprior surface mesh (x right, y up, z toward the camera)\n")
+            handle.write(f"# geoprior surface mesh, {_frame_words(mesh.frame)}\n")
             if mesh.colors is not None:
                 rows = np.concatenate([mesh.vertices, mesh.colors.astype(np.float32) / 255], axis=1)
                 np.savetxt(handle, rows, fmt="v %.6g %.6g %.6g %.4f %.4f %.4f")
@@ -158,6 +161,7 @@ def render_preview(mesh: Mesh, *, size: int | None = None, yaw_deg: float = 25.0
     side in pixels (default: 3 x the grid's, between 256 and 768)."""
     if len(mesh.vertices) == 0:
         raise ValueError("the mesh has no vertex to render")
+    mesh = mesh.in_frame("diligent")  # the view below is set up in geoprior's frame
     R = _rotation(yaw_deg, pitch_deg)
     P = (mesh.vertices.astype(np.float64) - mesh.vertices.mean(axis=0)) @ R.T
     N = mesh.normals.astype(np.float64) @ R.T

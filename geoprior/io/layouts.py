@@ -1,0 +1,124 @@
+"""Output layouts of a predicted normal map: which files, names, encodings, frames and backgrounds each tool reads.
+
+- ``ours`` (default): ``normal.png`` (8-bit) [+ ``normal16.png``, ``normal.exr``, ``normal.npy`` on request],
+  ``mask.png``, ``albedo.png`` [+ ``albedo.exr``] when an albedo is given; DiLiGenT frame by default.
+- ``meshroom``: what the Meshroom photometric-stereo nodes (mrSDMUniPS, mrLINOUniPS, mrUniMSPS; node outputs
+  ``<POSE_ID>_normals.png`` / ``.exr`` and ``<POSE_ID>_albedo.png``, README and node descriptions of
+  github.com/meshroomHub/mrSDMUniPS) write, so their node's output can be swapped for ours: ``<view>_normals.png``
+  16-bit ``round((n + 1) / 2 * 65535)`` with background 32768 (the encoded zero vector), ``<view>_normals.exr``
+  float32 with background 0 (with ``exr``), ``<view>_mask.png``, ``<view>_albedo.png`` (16-bit, linear); OpenGL
+  camera frame by default (x right, y up, z toward the camera; the nodes' switch also allows OpenCV).
+- ``rnb-neus2``: RNb-NeuS2's data folder (README "Data Convention" and ``tests/synthetic_scene.py`` of
+  github.com/RobinBruneau/RNb-NeuS2): ``normal/<view>.png`` (16-bit ``round((n + 1) / 2 * 65535)``, RGB = x, y, z,
+  0 outside the mask), ``mask/<view>.png`` (8-bit 0 / 255), optional ``albedo/<view>.png`` (16-bit), camera frame
+  with OpenGL axes (the only frame it reads). One predicted object is one view, named by its folder; the three
+  folders sit in the output root, beside the per-object folders, and ``cameras.npz`` is the user's to add.
+  RNb-NeuS2 pairs the n-th file of each folder with camera n, so view names must sort in camera order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from geoprior.frames import FRAMES, Frame
+from geoprior.io.images import write_albedo, write_mask, write_normal_exr, write_normal_npy, write_normal_png
+
+__all__ = ["LAYOUTS", "Layout", "layout_frame", "write_layout"]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A layout: its default frame, the frames it accepts, and where its convention is documented."""
+
+    name: str
+    frame: str
+    frames: tuple[str, ...]
+    source: str
+
+
+LAYOUTS: dict[str, Layout] = {
+    "ours": Layout("ours", "diligent", tuple(FRAMES), "geoprior (README, 'Outputs')"),
+    "meshroom": Layout("meshroom", "opengl", ("opengl", "opencv"),
+                       "meshroomHub/mrSDMUniPS node outputs; shared psCommon encoding of the Meshroom PS nodes"),
+    "rnb-neus2": Layout("rnb-neus2", "opengl", ("opengl", "diligent"),
+                        "RobinBruneau/RNb-NeuS2 README 'Data Convention', tests/synthetic_scene.py"),
+}
+
+
+def layout_frame(layout: str, frame: str | None = None) -> str:
+    """The frame files of ``layout`` are written in: ``frame`` if it accepts it, else its default (``frame`` None).
+    Raises ValueError for an unknown layout or a frame the layout's tool does not read."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; known: {', '.join(LAYOUTS)}")
+    spec = LAYOUTS[layout]
+    if frame is None:
+        return spec.frame
+    if frame not in FRAMES:
+        raise ValueError(f"unknown camera frame {frame!r}; known: {', '.join(FRAMES)}")
+    if frame not in spec.frames:
+        raise ValueError(f"layout {layout!r} is read in the {' or '.join(spec.frames)} frame, not {frame!r} "
+                         f"({spec.source})")
+    return frame
+
+
+def write_layout(
+    folder: str | Path,
+    view: str,
+    normals: np.ndarray,
+    mask: np.ndarray,
+    *,
+    layout: str = "ours",
+    frame: Frame | None = None,
+    formats: Sequence[str] = (),
+    albedo: np.ndarray | None = None,
+    root: str | Path | None = None,
+    overwrite: bool = False,
+) -> list[str]:
+    """Write one object's normals [H, W, 3] (geoprior's frame), mask [H, W] bool and optional linear albedo
+    [H, W, 3] in ``layout`` (module docstring) -> the written paths, relative to ``folder``.
+
+    folder: the object's output folder (may be a staging folder). view: the object's name. formats: extra
+    normal formats of ``ours`` / ``meshroom`` ("png16", "exr", "npy"). root: where ``rnb-neus2``'s normal/, mask/
+    and albedo/ go (default: ``folder``'s parent); its files are listed as ``../normal/<view>.png`` etc. when root
+    is that parent.
+    """
+    folder = Path(folder)
+    used = layout_frame(layout, frame)
+    written: list[Path] = []
+    if layout == "ours":
+        written.append(write_normal_png(folder / "normal.png", normals, 8, mask=mask, frame=used))
+        if "png16" in formats:
+            written.append(write_normal_png(folder / "normal16.png", normals, 16, mask=mask, frame=used))
+        if "exr" in formats:
+            written.append(write_normal_exr(folder / "normal.exr", normals, mask=mask, frame=used))
+        if "npy" in formats:
+            written.append(write_normal_npy(folder / "normal.npy", normals, mask=mask, frame=used))
+        written.append(write_mask(folder / "mask.png", mask))
+        if albedo is not None:
+            written.append(write_albedo(folder / "albedo.png", albedo, mask))
+            if "exr" in formats:
+                written.append(write_albedo(folder / "albedo.exr", albedo, mask))
+    elif layout == "meshroom":
+        written.append(write_normal_png(folder / f"{view}_normals.png", normals, 16, mask=mask, frame=used))
+        if "exr" in formats:
+            written.append(write_normal_exr(folder / f"{view}_normals.exr", normals, mask=mask, frame=used))
+        written.append(write_mask(folder / f"{view}_mask.png", mask))
+        if albedo is not None:
+            written.append(write_albedo(folder / f"{view}_albedo.png", albedo, mask, bits=16))
+    else:  # rnb-neus2
+        base = Path(root) if root is not None else folder.parent
+        for sub in ("normal", "mask") + (("albedo",) if albedo is not None else ()):
+            (base / sub).mkdir(parents=True, exist_ok=True)
+        written.append(write_normal_png(base / "normal" / f"{view}.png", normals, 16, mask=mask, frame=used,
+                                        background="black", overwrite=overwrite))
+        written.append(write_mask(base / "mask" / f"{view}.png", mask, overwrite=overwrite))
+        if albedo is not None:
+            written.append(write_albedo(base / "albedo" / f"{view}.png", albedo, mask, bits=16, overwrite=overwrite))
+        if base.resolve() == folder.parent.resolve():
+            return [f"../{p.parent.name}/{p.name}" for p in written]
+        return [str(p) for p in written]
+    return [p.name for p in written]
