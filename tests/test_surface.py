@@ -442,3 +442,168 @@ def test_rendered_sphere_normals_integrate_to_its_rendered_depth() -> None:
     e = (d @ t) / (d @ d) * d - t
     # tessellated sphere at 48 px: looser than the analytic bound
     assert np.sqrt(np.mean(e**2)) <= 0.02 * (t.max() - t.min())
+
+
+# ------------------------------------------------------------------------------------------ integrate: frames, files
+
+
+def test_integrate_opencv_frame_mesh_is_the_pinhole_back_projection_of_its_depth(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--frame opencv: vertices = depth * K^-1 [u, v, 1] (Open3D's pinhole back-projection), normals face -z."""
+    truth = perspective_sphere(40, 500.0)
+    np.save(tmp_path / "n.npy", convert_normals(truth.normals, "diligent", "opencv"))  # input in --frame too
+    out = tmp_path / "out"
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "n.npy", "-o", out, "--mask",
+                                _mask_png(tmp_path, truth), "--method", "poisson", "--focal", "500", "--frame",
+                                "opencv", "--obj")
+    assert status == 0, stderr
+    K = np.loadtxt(out / "K.txt")
+    depth = np.load(out / "depth.npy").astype(np.float64)
+    rows, cols = np.nonzero(truth.mask)
+    z = depth[rows, cols]
+    expected = np.stack([(cols - K[0, 2]) * z / K[0, 0], (rows - K[1, 2]) * z / K[1, 1], z], axis=1)
+    props, _ = read_ply(out / "mesh.ply")
+    vertices = np.stack([props["x"], props["y"], props["z"]], axis=1).astype(np.float64)
+    np.testing.assert_allclose(vertices, expected, rtol=2e-6, atol=1e-4)
+    normals = np.stack([props["nx"], props["ny"], props["nz"]], axis=1)
+    assert (normals[:, 2] < 0).mean() > 0.99  # toward the camera is -z in OpenCV's frame
+    record = json.loads((out / "surface.json").read_text())
+    assert record["frame"] == "opencv" and record["mesh"]["frame"] == "opencv" and "K.txt" in record["outputs"]
+    obj_vertices = np.array([line.split()[1:4] for line in (out / "mesh.obj").read_text().splitlines()
+                             if line.startswith("v ")], float)
+    np.testing.assert_allclose(obj_vertices, expected, rtol=1e-5, atol=1e-3)
+    assert "opencv camera frame" in (out / "mesh.obj").read_text().splitlines()[0]
+
+
+def _mask_png(tmp_path: Path, truth) -> Path:
+    path = tmp_path / "mask.png"
+    cv2.imwrite(str(path), truth.mask.astype(np.uint8) * 255)
+    return path
+
+
+def test_integrate_reads_the_frame_recorded_with_the_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("OpenEXR", reason="OpenEXR package not installed")
+    from geoprior.io.images import write_normal_exr
+
+    truth = hemisphere(32)
+    exr = write_normal_exr(tmp_path / "n.exr", truth.normals, mask=truth.mask, frame="opencv")
+    status, _, stderr = run_cli(capsys, "integrate", exr, "-o", tmp_path / "a", "--method", "poisson")
+    assert status == 0, stderr  # read as OpenCV normals (else every normal faces away)
+    record = json.loads((tmp_path / "a" / "surface.json").read_text())
+    assert record["input_frame"] == "opencv" and record["frame"] == "diligent"
+    status, _, stderr = run_cli(capsys, "integrate", exr, "-o", tmp_path / "b", "--input-frame", "diligent")
+    assert status == 1 and "'opencv' frame" in stderr and not (tmp_path / "b").exists()
+
+
+def test_integrate_never_replaces_its_input_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """issue 24: `integrate obj/normal.png -o obj --overwrite` replaced the whole folder."""
+    truth = hemisphere(32)
+    obj = tmp_path / "obj"
+    obj.mkdir()
+    write_normal_png(obj / "normal.png", truth.normals, 16, mask=truth.mask)
+    (obj / "notes.txt").write_text("mine")
+    before = {p.name: p.read_bytes() for p in obj.iterdir()}
+    for extra in ([], ["--overwrite"]):
+        status, _, stderr = run_cli(capsys, "integrate", obj / "normal.png", "-o", obj, *extra)
+        assert status == 1 and "contains the input" in stderr
+        assert {p.name: p.read_bytes() for p in obj.iterdir()} == before
+
+
+def test_integrate_overwrite_replaces_only_its_own_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    truth = hemisphere(32)
+    normals = write_normal_png(tmp_path / "normal.png", truth.normals, 16, mask=truth.mask)
+    out = tmp_path / "out"
+    assert run_cli(capsys, "integrate", normals, "-o", out, "--method", "fft", "--obj", "--focal", "300")[0] == 0
+    (out / "notes.txt").write_text("mine")
+    status, _, stderr = run_cli(capsys, "integrate", normals, "-o", out, "--method", "fft")
+    assert status == 1 and "--overwrite" in stderr and "depth.npy" in stderr
+    status, _, stderr = run_cli(capsys, "integrate", normals, "-o", out, "--method", "fft", "--overwrite")
+    assert status == 0, stderr
+    assert (out / "notes.txt").read_text() == "mine"  # not ours: kept
+    assert not (out / "mesh.obj").exists() and not (out / "K.txt").exists()  # ours from the last run, not rewritten
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_integrate_into_the_current_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """issue 24: `-o .` failed with a rename error."""
+    truth = hemisphere(32)
+    normals = write_normal_png(tmp_path / "normal.png", truth.normals, 16, mask=truth.mask)
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    status, _, stderr = run_cli(capsys, "integrate", normals, "-o", ".", "--method", "fft")
+    assert status == 0, stderr
+    assert {p.name for p in work.iterdir()} == {"depth.npy", "depth.exr", "depth.png", "mesh.ply", "preview.png",
+                                                 "surface.json"}
+    monkeypatch.chdir(tmp_path)
+    status, _, stderr = run_cli(capsys, "integrate", "normal.png", "-o", ".")
+    assert status == 1 and "contains the input" in stderr
+
+
+def test_integrate_exr_layouts_nan_background_and_refused_inputs(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture) -> None:
+    OpenEXR = pytest.importorskip("OpenEXR", reason="OpenEXR package not installed")
+    truth = hemisphere(32)
+    mask_png = _mask_png(tmp_path, truth)
+    reference = integrate(truth.normals, truth.mask, method="poisson")
+    # X, Y, Z channels with NaN background (issue 24: read as grey; NaN refused even with --mask)
+    nan = np.where(truth.mask[:, :, None], truth.normals, np.nan).astype(np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {c: np.ascontiguousarray(nan[:, :, i]) for i, c in enumerate("XYZ")}) as exr:
+        exr.write(str(tmp_path / "xyz.exr"))
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "xyz.exr", "-o", tmp_path / "a", "--mask", mask_png,
+                                "--method", "poisson")
+    assert status == 0, stderr
+    record = json.loads((tmp_path / "a" / "surface.json").read_text())
+    assert "EXR channels X, Y, Z" in record["input_read"]
+    np.testing.assert_allclose(np.load(tmp_path / "a" / "depth.npy")[truth.mask], reference.depth[truth.mask],
+                               atol=1e-4)
+    # a one-channel image (our own depth PNG) is not a normal map
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "a" / "depth.png", "-o", tmp_path / "b")
+    assert status == 1 and "three channels" in stderr and not (tmp_path / "b").exists()
+    # float normals stored as (n + 1) / 2: a loud warning naming the option, and the option reads them right
+    np.save(tmp_path / "offset.npy", np.where(truth.mask[:, :, None], (truth.normals + 1) / 2, 0).astype(np.float32))
+    with caplog.at_level("WARNING"):
+        run_cli(capsys, "integrate", tmp_path / "offset.npy", "-o", tmp_path / "c", "--mask", mask_png,
+                "--clamp-back-facing")
+    assert any(r.levelname == "WARNING" and "--encoding offset" in r.getMessage() for r in caplog.records)
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "offset.npy", "-o", tmp_path / "d", "--mask",
+                                mask_png, "--encoding", "offset", "--method", "poisson")
+    assert status == 0, stderr
+    np.testing.assert_allclose(np.load(tmp_path / "d" / "depth.npy")[truth.mask], reference.depth[truth.mask],
+                               atol=1e-3)
+
+
+def test_integrate_without_scipy_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    truth = hemisphere(16)
+    np.save(tmp_path / "n.npy", truth.normals)
+    for name in [m for m in sys.modules if m == "scipy" or m.startswith("scipy.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "scipy", None)
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "n.npy", "-o", tmp_path / "out")
+    assert status == 1 and "needs scipy" in stderr and "Traceback" not in stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_integrate_mesh_colours_as_the_readme_says(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """issue 24: README said integrate's mesh.ply has vertex colours; it has them with --colors, not without."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert "colours with `--colors IMAGE`" in readme
+    truth = hemisphere(24)
+    np.save(tmp_path / "n.npy", truth.normals)
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "n.npy", "-o", tmp_path / "plain", "--method", "fft")
+    assert status == 0, stderr
+    assert "red" not in read_ply(tmp_path / "plain" / "mesh.ply")[0]
+    image = np.zeros((24, 24, 3), np.uint8)
+    image[..., 0], image[..., 1], image[..., 2] = np.arange(24)[None, :] * 10, np.arange(24)[:, None] * 10, 77
+    cv2.imwrite(str(tmp_path / "photo.png"), image[:, :, ::-1])
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "n.npy", "-o", tmp_path / "coloured", "--method",
+                                "fft", "--colors", tmp_path / "photo.png")
+    assert status == 0, stderr
+    props, _ = read_ply(tmp_path / "coloured" / "mesh.ply")
+    rows, cols = np.nonzero(truth.mask)
+    np.testing.assert_array_equal(np.stack([props["red"], props["green"], props["blue"]], axis=1), image[rows, cols])
