@@ -8,14 +8,17 @@ converter serves unit normals, 3-D points and any other camera-frame vectors.
 
 from __future__ import annotations
 
-from typing import Literal, TypeVar
+import sys
+from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["FRAMES", "Frame", "convert_frame", "convert_normals", "opencv_to_diligent"]
 
-Vectors = TypeVar("Vectors", np.ndarray, torch.Tensor)
+Vectors = TypeVar("Vectors", np.ndarray, "torch.Tensor")
 
 Frame = Literal["diligent", "opengl", "opencv"]
 
@@ -37,9 +40,11 @@ def convert_frame(vectors: Vectors, src: Frame, dst: Frame = "diligent") -> Vect
     """Camera-frame vectors [..., 3] (normals or points) from frame ``src`` to frame ``dst``.
 
     numpy arrays or torch tensors (kept on their device). Keeps the input's float dtype (integers become
-    float32); zeros and NaNs stay as they are.
+    float32); zeros and NaNs stay as they are. torch is only touched when given a tensor (numpy callers such as
+    :mod:`geoprior.io` stay torch-free).
     """
-    if isinstance(vectors, torch.Tensor):
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(vectors, torch.Tensor):
         if vectors.shape[-1:] != (3,):
             raise ValueError(f"expected vectors [..., 3], got shape {tuple(vectors.shape)}")
         dtype = vectors.dtype if vectors.is_floating_point() else torch.float32

@@ -541,36 +541,71 @@ def test_integrate_into_the_current_folder(tmp_path: Path, capsys: pytest.Captur
     assert status == 1 and "contains the input" in stderr
 
 
-def test_integrate_exr_layouts_nan_background_and_refused_inputs(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture) -> None:
+def _write_exr(path: Path, normals: np.ndarray, names: str) -> Path:
     OpenEXR = pytest.importorskip("OpenEXR", reason="OpenEXR package not installed")
-    truth = hemisphere(32)
-    mask_png = _mask_png(tmp_path, truth)
-    reference = integrate(truth.normals, truth.mask, method="poisson")
-    # X, Y, Z channels with NaN background (issue 24: read as grey; NaN refused even with --mask)
-    nan = np.where(truth.mask[:, :, None], truth.normals, np.nan).astype(np.float32)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    with OpenEXR.File(header, {c: np.ascontiguousarray(nan[:, :, i]) for i, c in enumerate("XYZ")}) as exr:
-        exr.write(str(tmp_path / "xyz.exr"))
-    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "xyz.exr", "-o", tmp_path / "a", "--mask", mask_png,
-                                "--method", "poisson")
+    with OpenEXR.File(header, {c: np.ascontiguousarray(normals[:, :, i]) for i, c in enumerate(names)}) as exr:
+        exr.write(str(path))
+    return path
+
+
+def test_integrate_reads_exr_channels_x_y_z_and_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """issue 24: an EXR with channels X, Y, Z was read as grey (Y repeated)."""
+    truth = hemisphere(32)
+    xyz = _write_exr(tmp_path / "xyz.exr", truth.normals, "XYZ")
+    status, stdout, stderr = run_cli(capsys, "integrate", xyz, "-o", tmp_path / "a", "--method", "poisson")
     assert status == 0, stderr
-    record = json.loads((tmp_path / "a" / "surface.json").read_text())
-    assert "EXR channels X, Y, Z" in record["input_read"]
+    assert "read EXR channels X, Y, Z" in stdout
+    assert "EXR channels X, Y, Z" in json.loads((tmp_path / "a" / "surface.json").read_text())["input_read"]
+    reference = integrate(truth.normals, truth.mask, method="poisson")
     np.testing.assert_allclose(np.load(tmp_path / "a" / "depth.npy")[truth.mask], reference.depth[truth.mask],
                                atol=1e-4)
-    # a one-channel image (our own depth PNG) is not a normal map
+
+
+def test_integrate_exr_with_nan_background_and_a_mask(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """issue 24: NaN outside --mask was refused for EXR (the same array as .npy worked)."""
+    truth = hemisphere(32)
+    nan = np.where(truth.mask[:, :, None], truth.normals, np.nan).astype(np.float32)
+    exr = _write_exr(tmp_path / "nan.exr", nan, "RGB")
+    status, _, stderr = run_cli(capsys, "integrate", exr, "-o", tmp_path / "a", "--mask", _mask_png(tmp_path, truth),
+                                "--method", "poisson")
+    assert status == 0, stderr
+    reference = integrate(truth.normals, truth.mask, method="poisson")
+    np.testing.assert_allclose(np.load(tmp_path / "a" / "depth.npy")[truth.mask], reference.depth[truth.mask],
+                               atol=1e-4)
+    inside = nan.copy()
+    inside[16, 16] = np.nan  # NaN inside the mask is still refused
+    exr = _write_exr(tmp_path / "inside.exr", inside, "RGB")
+    status, _, stderr = run_cli(capsys, "integrate", exr, "-o", tmp_path / "b", "--mask", tmp_path / "mask.png")
+    assert status == 1 and "NaN" in stderr and not (tmp_path / "b").exists()
+
+
+def test_integrate_refuses_a_one_channel_image(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """issue 24: a one-channel image (our own 16-bit depth PNG) was accepted as a normal map."""
+    truth = hemisphere(32)
+    write_normal_png(tmp_path / "normal.png", truth.normals, 16, mask=truth.mask)
+    assert run_cli(capsys, "integrate", tmp_path / "normal.png", "-o", tmp_path / "a", "--method", "fft")[0] == 0
     status, _, stderr = run_cli(capsys, "integrate", tmp_path / "a" / "depth.png", "-o", tmp_path / "b")
-    assert status == 1 and "three channels" in stderr and not (tmp_path / "b").exists()
-    # float normals stored as (n + 1) / 2: a loud warning naming the option, and the option reads them right
+    assert status == 1 and "three channels" in stderr and "depth.png" in stderr and not (tmp_path / "b").exists()
+
+
+def test_integrate_warns_loudly_on_float_normals_stored_as_n_plus_1_over_2(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture) -> None:
+    """issue 24: a float .npy holding (n + 1) / 2 was renormalised with an INFO log only."""
+    truth = hemisphere(32)
+    mask_png = _mask_png(tmp_path, truth)
     np.save(tmp_path / "offset.npy", np.where(truth.mask[:, :, None], (truth.normals + 1) / 2, 0).astype(np.float32))
     with caplog.at_level("WARNING"):
         run_cli(capsys, "integrate", tmp_path / "offset.npy", "-o", tmp_path / "c", "--mask", mask_png,
                 "--clamp-back-facing")
     assert any(r.levelname == "WARNING" and "--encoding offset" in r.getMessage() for r in caplog.records)
-    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "offset.npy", "-o", tmp_path / "d", "--mask",
-                                mask_png, "--encoding", "offset", "--method", "poisson")
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        status, _, stderr = run_cli(capsys, "integrate", tmp_path / "offset.npy", "-o", tmp_path / "d", "--mask",
+                                    mask_png, "--encoding", "offset", "--method", "poisson")
     assert status == 0, stderr
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
+    reference = integrate(truth.normals, truth.mask, method="poisson")
     np.testing.assert_allclose(np.load(tmp_path / "d" / "depth.npy")[truth.mask], reference.depth[truth.mask],
                                atol=1e-3)
 

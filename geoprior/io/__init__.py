@@ -13,6 +13,7 @@ from geoprior.io.images import (
     IMAGE_EXTENSIONS,
     ImageData,
     MaskData,
+    NormalMap,
     decode_normal_map,
     encode_normal_map,
     read_image,
@@ -20,6 +21,8 @@ from geoprior.io.images import (
     read_mask,
     read_mask_with_source,
     read_normal_map,
+    read_normals,
+    write_albedo,
     write_error_map,
     write_mask,
     write_normal_exr,
@@ -27,11 +30,14 @@ from geoprior.io.images import (
     write_normal_png,
     write_tiled_preview,
 )
+from geoprior.io.layouts import LAYOUTS, write_layout
 
 __all__ = [
     "IMAGE_EXTENSIONS",
+    "LAYOUTS",
     "ImageData",
     "MaskData",
+    "NormalMap",
     "PSObject",
     "decode_normal_map",
     "detect_format",
@@ -44,12 +50,15 @@ __all__ = [
     "read_mask",
     "read_mask_with_source",
     "read_normal_map",
+    "read_normals",
     "read_object",
     "read_ps_folder",
+    "write_albedo",
     "write_error_map",
     "write_mask",
     "write_normal_exr",
     "write_normal_npy",
     "write_normal_png",
+    "write_layout",
     "write_tiled_preview",
 ]

@@ -16,6 +16,7 @@ photometric-stereo nodes write; ``background="black"`` writes 0), 0 in float fil
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -315,8 +316,6 @@ NormalEncoding = Literal["offset", "signed", "diligent"]
 
 def _sidecar_frame(path: Path) -> tuple[str, str] | None:
     """(frame, source) from a result.json / surface.json beside ``path`` that lists it among its outputs."""
-    import json
-
     for name in _SIDECARS:
         try:
             record = json.loads((path.parent / name).read_text())

@@ -195,8 +195,9 @@ def _cmd_integrate(args: argparse.Namespace) -> int:
         raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    print(f"{args.normals}: read {normal_map.layout}, {normal_map.frame} frame ({normal_map.frame_source})")
     print(f"{args.normals}: {surface.method}, {surface.iterations} iteration(s), energy {surface.energy:.4g}, "
-          f"{surface.time_s:.2f} s, {surface.num_components} component(s), {args.frame} frame -> {out}")
+          f"{surface.time_s:.2f} s, {surface.num_components} component(s), mesh in the {args.frame} frame -> {out}")
     return 0
 
 
