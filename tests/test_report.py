@@ -33,8 +33,9 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     write_sphere_object(data / "dome", num_images=5)
     assert main(["predict", str(data), "-o", str(root / "R"), "--random-weights", *FAST, "--surface",
                  "--surface-method", "poisson"]) == 0
-    assert main(["eval", str(data), "--method", "woodham", "--k", "3,4,all", "--json", str(root / "E.json")]) == 0
-    return {"predict": root / "R", "eval": root / "E.json", "root": root}
+    assert main(["eval", str(data), "--method", "woodham", "--k", "3,4,all", "--json", str(root / "E.json"),
+                 "--records", str(root / "records")]) == 0
+    return {"predict": root / "R", "eval": root / "E.json", "records": root / "records", "root": root}
 
 
 def images_of(page: str) -> list[str]:
@@ -75,6 +76,8 @@ def test_eval_report_table_and_curve(results: dict[str, Path]) -> None:
     assert len(points) == 3
     heights = [float(p.split(",")[1]) for p in points]  # higher MAE = smaller y on the page
     assert np.argsort(heights).tolist() == np.argsort([-means[k] for k in ("K=3", "K=4", "K=all")]).tolist()
+    from_records = build_report(results["records"])  # the --records folder gives the same table and curve
+    assert from_records.split("<table>", 1)[1] == page.split("<table>", 1)[1]
 
 
 def test_report_command_refuses_what_it_cannot_read_or_would_replace(results: dict[str, Path],
@@ -95,7 +98,9 @@ PROBE = """<script>window.addEventListener("load", () => { document.body.setAttr
 [...document.images].map(i => (i.complete && i.naturalWidth > 0) ? 1 : 0).join("")); });</script>"""
 
 
-def chromium() -> str:
+@pytest.fixture(scope="module")
+def browser() -> str:
+    """The Chromium binary (before ``results``, so a skip costs no predict run)."""
     for name in ("chromium", "chromium-browser", "google-chrome"):
         if shutil.which(name):
             return shutil.which(name)
@@ -114,8 +119,7 @@ def run_chromium(browser: str, profile: Path, *args: str) -> subprocess.Complete
 
 
 @pytest.mark.parametrize("kind", ["predict", "eval"])
-def test_report_in_headless_chromium(results: dict[str, Path], tmp_path: Path, kind: str) -> None:
-    browser = chromium()
+def test_report_in_headless_chromium(browser: str, results: dict[str, Path], tmp_path: Path, kind: str) -> None:
     page = build_report(results[kind])
     count = len(images_of(page))
     (tmp_path / "report.html").write_text(page)

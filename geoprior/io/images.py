@@ -344,6 +344,8 @@ def _warn_if_offset(normals: np.ndarray, valid: np.ndarray, path: Path) -> None:
         return
     as_is = np.median(np.abs(np.linalg.norm(values, axis=1) - 1))
     shifted = np.median(np.abs(np.linalg.norm(2 * values - 1, axis=1) - 1))
+    # DiLiGenT's real GT maps (cat, reading, harvest, ball): stored as n, min component -1 (never checked further);
+    # stored as (n + 1) / 2, as_is 0.18-0.20 and shifted < 1e-6: the bounds below sit far from both.
     if shifted < 0.02 and as_is > 0.05:
         _logger.warning(
             "%s: these float normals look stored as (n + 1) / 2 (every component in [0, 1], and 2 v - 1 has unit "
