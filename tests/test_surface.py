@@ -493,6 +493,13 @@ def test_integrate_reads_the_frame_recorded_with_the_input(tmp_path: Path, capsy
     assert record["input_frame"] == "opencv" and record["frame"] == "diligent"
     status, _, stderr = run_cli(capsys, "integrate", exr, "-o", tmp_path / "b", "--input-frame", "diligent")
     assert status == 1 and "'opencv' frame" in stderr and not (tmp_path / "b").exists()
+    # a DiLiGenT-frame file that records no frame, with --frame opencv for the mesh: --input-frame says what it is
+    np.save(tmp_path / "n.npy", truth.normals)
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "n.npy", "-o", tmp_path / "c", "--frame", "opencv")
+    assert status == 1 and "read in the opencv frame (default)" in stderr and "--input-frame" in stderr
+    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "n.npy", "-o", tmp_path / "c", "--frame", "opencv",
+                                "--input-frame", "diligent", "--method", "poisson")
+    assert status == 0, stderr
 
 
 def test_integrate_never_replaces_its_input_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -184,7 +184,7 @@ def _read_native(path: Path, *, allow_black: bool, allow_nonfinite: bool) -> tup
         if raw is None:
             raise ValueError(f"{path}: unreadable or corrupt image (OpenCV could not decode it)")
         count = 1 if raw.ndim == 2 else raw.shape[2]
-        layout = {1: "1 channel (grey)", 2: "grey + alpha", 3: "B, G, R", 4: "B, G, R, A"}.get(count, f"{count} ch")
+        layout = {1: "1 channel (grey)", 2: "grey + alpha", 3: "R, G, B", 4: "R, G, B, A"}.get(count, f"{count} ch")
     if raw.dtype in _INT_BITS:
         bit_depth = _INT_BITS[raw.dtype]
     elif raw.dtype in (np.float32, np.float16, np.float64):

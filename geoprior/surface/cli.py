@@ -176,9 +176,15 @@ def _cmd_integrate(args: argparse.Namespace) -> int:
                               encoding=args.encoding)
     colors = read_image(args.colors, allow_black=True).pixels if args.colors else None
     camera = camera_from_args(args, normal_map.normals.shape[:2])
-    surface = integrate_with_progress(normal_map.normals, mask, camera, args, source=str(args.normals),
-                                      mask_source=str(args.mask) if args.mask else "mask",
-                                      back_facing="clamp" if args.clamp_back_facing else "error")
+    try:
+        surface = integrate_with_progress(normal_map.normals, mask, camera, args, source=str(args.normals),
+                                          mask_source=str(args.mask) if args.mask else "mask",
+                                          back_facing="clamp" if args.clamp_back_facing else "error")
+    except ValueError as err:
+        if "face away" not in str(err):
+            raise
+        raise ValueError(f"{err}. The input was read in the {normal_map.frame} frame ({normal_map.frame_source}); "
+                         "pass --input-frame if it is in another") from None
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=".geoprior-integrate-"))
