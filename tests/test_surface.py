@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import cv2
@@ -242,15 +243,25 @@ def test_integrate_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[
     truth = hemisphere(48)
     normals_png = write_normal_png(tmp_path / "normal.png", truth.normals, 16, mask=truth.mask)
     out = tmp_path / "out"
+    start = time.perf_counter()
     status, stdout, stderr = run_cli(capsys, "integrate", normals_png, "-o", out, "--method", "bini", "--k", "2",
                                      "--focal", "600", "--obj")
+    wall = time.perf_counter() - start
     assert status == 0, stderr
     names = {"depth.npy", "depth.exr", "depth.png", "K.txt", "mesh.ply", "mesh.obj", "preview.png", "surface.json"}
     assert {p.name for p in out.iterdir()} == names
     np.testing.assert_array_equal(np.loadtxt(out / "K.txt"), [[600, 0, 23.5], [0, 600, 23.5], [0, 0, 1]])
     record = json.loads((out / "surface.json").read_text())
     assert record["method"] == "bini" and record["camera"]["type"] == "perspective" and record["camera"]["fx"] == 600
-    assert record["iterations"] >= 1 and record["energy"] >= 0 and record["time_s"] > 0
+    # the record is the library's own run on the same decoded map (an independent call), and its time is part of
+    # the command's wall time
+    from geoprior.io.images import read_normals
+
+    ref = integrate(read_normals(normals_png).normals, None, PerspectiveCamera.from_focal(600, truth.mask.shape),
+                    "bini", k=2)
+    assert record["iterations"] == ref.iterations >= 2
+    assert record["energy"] == pytest.approx(ref.energy, rel=1e-9)
+    assert 0 < record["time_s"] <= wall
     depth = np.load(out / "depth.npy")
     assert depth.dtype == np.float32 and np.isnan(depth[~truth.mask]).all() and np.isfinite(depth[truth.mask]).all()
     with OpenEXR.File(str(out / "depth.exr")) as exr:
