@@ -23,7 +23,7 @@ from geoprior.eval.woodham import woodham
 from geoprior.io.datasets import PSObject, read_object
 from geoprior.io.images import IMAGE_EXTENSIONS
 from geoprior.predict import Prediction, Predictor, select_images
-from geoprior.refine import ShadingRefinement, refine_with_shading
+from geoprior.shading import UncalibratedResult, uncalibrated_ps
 
 __all__ = [
     "ObjectRecord",
@@ -44,6 +44,7 @@ _logger = logging.getLogger(__name__)
 Method = Literal["geounips", "woodham", "vggt-depth", "moge-normal"]
 PRIOR_METHODS = ("vggt-depth", "moge-normal")
 ProtocolChoice = Literal["auto", "mask", "gt_valid"]
+ShadingChoice = Literal["auto", "on", "off"]
 
 
 # ----------------------------------------------------------------------------------------------- discovery
@@ -116,7 +117,8 @@ class ObjectResult:
     protocol: str | None
     time_s: float
     prediction: Prediction | None = None
-    refinement: ShadingRefinement | None = None
+    refinement: UncalibratedResult | None = None
+    shading: str | None = None
 
 
 def _protocol(obj: PSObject, protocol: ProtocolChoice) -> Literal["mask", "gt_valid"]:
@@ -129,22 +131,22 @@ def _protocol(obj: PSObject, protocol: ProtocolChoice) -> Literal["mask", "gt_va
 
 def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = None, k: int | None = None,
                seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None,
-               refine_shading: bool = False) -> ObjectResult:
+               shading: ShadingChoice | None = None, refine_shading: bool = False) -> ObjectResult:
     """Run ``method`` on ``obj`` with K = ``k`` images (None: all) and score it if the object has GT.
     ``prior``: the :class:`~geoprior.eval.priors.PriorBaseline` of the "vggt-depth" / "moge-normal" methods.
-    ``refine_shading``: refine GeoUniPS's normals with the images' shading (:func:`geoprior.refine.refine_with_shading`;
-    for one distant light per image)."""
+    ``shading`` (GeoUniPS only; None: "auto"): the uncalibrated stage on GeoUniPS's normals
+    (:func:`geoprior.shading.uncalibrated_ps`), "auto" where the fit says the images support it, "on" regardless,
+    "off" not at all; ``refine_shading=True`` means "on". ``result.refinement`` says what ran and why."""
     start = time.perf_counter()
     prediction = refinement = None
-    if refine_shading and method != "geounips":
-        raise ValueError(f"refine_shading refines GeoUniPS normals, not {method!r}")
+    shading = _shading_mode(method, shading, refine_shading)
     if method == "geounips":
         if predictor is None:
             raise ValueError("method 'geounips' needs a Predictor")
         prediction = predictor.predict(native_images(obj), obj.mask, seed=seed, max_images=k)
         normals, mask, indices = prediction.normals, prediction.mask, prediction.indices
-        if refine_shading:
-            refinement = refine_with_shading(obj.images[indices], mask, normals)
+        if shading != "off":
+            refinement = uncalibrated_ps(obj.images[indices], mask, normals, mode=shading)
             normals = refinement.normals
     elif method == "woodham":
         if obj.light_dirs is None:
@@ -171,7 +173,21 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
         mae = mean_angular_error(normals, obj.normal_gt, obj.mask, protocol=used)
         error = angular_error_map(normals, obj.normal_gt, eval_mask)
     return ObjectResult(normals, mask, np.asarray(indices), mae, error, eval_mask, used, elapsed, prediction,
-                        refinement)
+                        refinement, shading if method == "geounips" else None)
+
+
+def _shading_mode(method: str, shading: str | None, refine_shading: bool) -> str:
+    """The stage's mode: ``refine_shading`` is "on"; None is "auto" for GeoUniPS ("off" for the others)."""
+    if shading not in (None, "auto", "on", "off"):
+        raise ValueError(f"unknown shading {shading!r}; expected 'auto', 'on' or 'off'")
+    if refine_shading and shading not in (None, "on"):
+        raise ValueError(f"refine_shading=True means shading='on', not {shading!r}")
+    wanted = "on" if refine_shading else shading
+    if method != "geounips":
+        if wanted in ("auto", "on"):
+            raise ValueError(f"the shading stage refines GeoUniPS normals, not {method!r}")
+        return "off"
+    return wanted or "auto"
 
 
 # ----------------------------------------------------------------------------------------------- records

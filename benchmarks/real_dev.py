@@ -1,0 +1,81 @@
+"""The default pipeline on real captures: DiLiGenT ball, cat and reading (``../shared/real_dev``), K = 1, 4, 16.
+
+Rows per object and K: the network alone (``shading="off"``), the default pipeline (network + the uncalibrated
+stage, ``shading="auto"``; the stage needs 6 images, so below that it is the network), and calibrated least
+squares (Woodham, given DiLiGenT's light directions and intensities, which the pipeline never reads). Images are
+drawn as ``geoprior predict --max-images K --seed 0`` draws them; MAE over ``mask.png`` against ``Normal_gt.png``.
+Also one timing row: the demo blob at 512², K = 16, network + stage (the issue's bound is 40 s).
+
+    python benchmarks/real_dev.py [--data ../shared/real_dev/diligent_crop] [--ks 1,4,16] [--threads 2]
+
+Not a test: pytest never collects this folder.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geoprior.cli import load_model
+from geoprior.eval.runner import run_object
+from geoprior.io.datasets import read_object
+from geoprior.predict import Predictor
+from geoprior.synthetic import render_blob, write_diligent
+
+OBJECTS = ("ballPNG", "catPNG", "readingPNG")
+
+
+def _blob_timing(predictor: Predictor, folder: Path) -> tuple[float, float, float, bool]:
+    """(network s, network + stage s, MAE, applied) on the 512² blob at K = 16."""
+    obj = read_object(write_diligent(render_blob(size=512, num_lights=16, seed=0), folder))
+    start = time.perf_counter()
+    result = run_object(obj, "geounips", predictor=predictor, shading="auto")
+    total = time.perf_counter() - start
+    network = result.prediction.time_s if result.prediction is not None else float("nan")
+    return network, total, float(result.mae), bool(result.refinement and result.refinement.applied)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1] / "../shared/real_dev/diligent_crop")
+    parser.add_argument("--ks", default="1,4,16")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--no-timing", action="store_true", help="skip the 512² blob timing row")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    model, _ = load_model(None)
+    predictor = Predictor(model)
+    ks = [int(k) for k in args.ks.split(",")]
+    print("| object | K | network (°) | network + stage, auto (°) | stage applied | calibrated LS (°) |")
+    print("|---|---:|---:|---:|---|---:|")
+    sums: dict[int, np.ndarray] = {k: np.zeros(3) for k in ks}
+    for name in OBJECTS:
+        obj = read_object(args.data / name)
+        for k in ks:
+            net = run_object(obj, "geounips", predictor=predictor, k=k, seed=0, shading="off")
+            start = time.perf_counter()
+            auto = run_object(obj, "geounips", predictor=predictor, k=k, seed=0, shading="auto")
+            ls = run_object(obj, "woodham", k=k, seed=0).mae if k >= 3 else float("nan")
+            refinement = auto.refinement
+            applied = "yes" if refinement is not None and refinement.applied else "no"
+            print(f"| {name} | {k} | {net.mae:.2f} | {auto.mae:.2f} | {applied} | "
+                  f"{'n/a' if np.isnan(ls) else f'{ls:.2f}'} |", flush=True)
+            if refinement is not None:
+                print(f"<!-- {name} K={k}: {refinement.reason}; {time.perf_counter() - start:.1f} s -->", flush=True)
+            sums[k] += [net.mae, auto.mae, ls]
+    for k in ks:
+        mean = sums[k] / len(OBJECTS)
+        print(f"| **mean** | {k} | {mean[0]:.2f} | {mean[1]:.2f} | | {'n/a' if np.isnan(mean[2]) else f'{mean[2]:.2f}'} |")
+    if not args.no_timing:
+        import tempfile
+        with tempfile.TemporaryDirectory() as tmp:
+            network, total, mae, applied = _blob_timing(predictor, Path(tmp) / "blobPNG")
+        print(f"\n512² blob, K = 16: network {network:.1f} s, network + stage {total:.1f} s "
+              f"(stage applied: {applied}), MAE {mae:.2f}°")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,6 @@
+"""Uncalibrated photometric stereo from a network's normals: factorisation, GBR, the auto decision."""
+
+from geoprior.shading.decide import THRESHOLDS, Decision, decide
+from geoprior.shading.stage import MIN_IMAGES, MIN_PIXELS, UncalibratedResult, uncalibrated_ps
+
+__all__ = ["MIN_IMAGES", "MIN_PIXELS", "THRESHOLDS", "Decision", "UncalibratedResult", "decide", "uncalibrated_ps"]

@@ -1,0 +1,167 @@
+"""The uncalibrated photometric-stereo stage: a network's normals sharpened by the images' shading, no lights.
+
+Steps (each in its own module): the robust rank-3 factorisation of the images (:mod:`.factor`), integrability
+to the GBR family and the prior and highlights to one member (:mod:`.gbr`), the decision whether the images
+support the result (:mod:`.decide`). Normals are in the DiLiGenT frame (x right, y up, z toward the camera),
+orthographic viewer at +z.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from geoprior.shading.decide import Decision, decide, light_statistics
+from geoprior.shading.factor import factorise, intensity_matrix, unit
+from geoprior.shading.gbr import gbr_from_prior, highlight_depth_scale, integrable_frame
+
+__all__ = ["MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
+
+#: Fewer images than this leave too few lit, highlight-free observations per pixel for a reliable fit.
+MIN_IMAGES = 6
+#: Fewer fitted object pixels than this cannot fix the 3 x 3 ambiguity.
+MIN_PIXELS = 64
+
+
+@dataclass(frozen=True)
+class UncalibratedResult:
+    """normals [H, W, 3] float32 unit on ``mask`` (the prior's unless ``applied``); mask [H, W] bool: the input
+    mask where the prior is a finite non-zero normal; albedo [H, W, 3] float32 (the 99th percentile over the
+    fitted pixels = 1; None unless applied); lights [K, 3] light vectors of the resolved fit (direction x
+    intensity, one common factor; NaN for images left out or when nothing was fitted); fitted [H, W] bool pixels
+    fitted from the images (>= 3 inlier values); applied: the normals are the stage's; reason: why (or why
+    not); statistics: the figures the decision read (see :func:`geoprior.shading.decide.decide`) and the fit's
+    (inlier_fraction, depth_scale, gbr (mu, nu, lambda), highlight_error_deg, change_deg from the prior,
+    images_used)."""
+
+    normals: np.ndarray
+    mask: np.ndarray
+    albedo: np.ndarray | None
+    lights: np.ndarray
+    fitted: np.ndarray
+    applied: bool
+    reason: str
+    statistics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def depth_scale(self) -> float:
+        """Depth scale the highlights set (1.0: the prior's)."""
+        return float(self.statistics.get("depth_scale", 1.0))
+
+    @property
+    def inlier_fraction(self) -> float:
+        """Share of (pixel, image) values the fit used."""
+        return float(self.statistics.get("inlier_fraction", 0.0))
+
+    @property
+    def change_deg(self) -> float:
+        """Mean angle between the stage's normals and the prior (recorded only; the decision does not read it)."""
+        return float(self.statistics.get("change_deg", 0.0))
+
+    @property
+    def highlight_error_deg(self) -> float | None:
+        """Mean angle between highlight normals and half vectors at the depth scale (None: no highlights)."""
+        return self.statistics.get("highlight_error_deg")
+
+
+def _check(images: np.ndarray, mask: np.ndarray, prior: np.ndarray) -> None:
+    if images.ndim not in (3, 4) or (images.ndim == 4 and images.shape[3] != 3):
+        raise ValueError(f"images must be [K, H, W, 3] or [K, H, W], got {images.shape}")
+    height, width = images.shape[1:3]
+    if mask.shape != (height, width) or prior.shape != (height, width, 3):
+        raise ValueError(f"mask {mask.shape} and prior {prior.shape} must be [{height}, {width}] and "
+                         f"[{height}, {width}, 3] for these images")
+
+
+def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights: np.ndarray,
+            inliers: np.ndarray) -> np.ndarray:
+    """Per-channel least-squares albedo [P, C] of unit ``normals`` [P, 3] under ``lights`` [3, K], inliers only."""
+    values = images[:, pixels].astype(np.float64)  # [K, P, C] or [K, P]
+    values = np.where(np.isfinite(values), values, 0.0)
+    values = values[..., None] if values.ndim == 2 else values
+    shading = np.clip(normals @ lights, 0, None) * inliers  # [P, K]
+    top = np.einsum("pk,kpc->pc", shading, values)
+    bottom = np.sum(shading**2, axis=1, keepdims=True)
+    albedo = np.divide(top, bottom, out=np.zeros_like(top), where=bottom > 0)
+    scale = np.percentile(albedo[bottom[:, 0] > 0], 99) if (bottom > 0).any() else 0.0
+    albedo = albedo / scale if scale > 0 else albedo
+    return np.repeat(albedo, 3, axis=1) if albedo.shape[1] == 1 else albedo
+
+
+def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
+                    mode: Literal["auto", "on"] = "auto", depth_scale: Literal["prior", "highlights"] = "highlights",
+                    max_highlight_error_deg: float = 12.0, dark: float = 0.02) -> UncalibratedResult:
+    """Uncalibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
+    ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
+
+    mode "on" applies whatever is fitted; "auto" applies it only when :func:`geoprior.shading.decide.decide`
+    finds the images explained by distant lights. Input the stage cannot use (fewer than :data:`MIN_IMAGES`
+    images, too few lit unsaturated values, fewer than :data:`MIN_PIXELS` pixels) returns the prior with the
+    reason; ValueError only for inconsistent shapes or an unknown mode. dark: values below this share of their
+    image's 99th percentile count as shadow.
+    """
+    images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
+    prior = np.asarray(prior, dtype=np.float64)
+    _check(images, mask, prior)
+    if mode not in ("auto", "on") or depth_scale not in ("prior", "highlights"):
+        raise ValueError(f"mode must be 'auto' or 'on' and depth_scale 'prior' or 'highlights', got {mode!r}, "
+                         f"{depth_scale!r}")
+    num, height, width = images.shape[:3]
+    valid = mask & np.isfinite(prior).all(axis=-1) & (np.linalg.norm(np.nan_to_num(prior), axis=-1) > 0)
+    target = np.zeros((height, width, 3))
+    target[valid] = unit(prior[valid])
+    lights_none = np.full((num, 3), np.nan, np.float32)
+
+    def keep(reason: str, stats: dict[str, Any] | None = None, fitted: np.ndarray | None = None) -> UncalibratedResult:
+        fitted_map = np.zeros((height, width), bool) if fitted is None else fitted
+        return UncalibratedResult(target.astype(np.float32), valid, None, lights_none, fitted_map, False, reason,
+                                  stats or {})
+
+    if num < MIN_IMAGES:
+        return keep(f"needs at least {MIN_IMAGES} images, got {num}")
+    if valid.sum() < MIN_PIXELS:
+        return keep(f"needs at least {MIN_PIXELS} object pixels with a prior normal, got {int(valid.sum())}")
+    matrix = intensity_matrix(images, valid, dark=dark)
+    if matrix.images.sum() < MIN_IMAGES:
+        return keep(f"only {int(matrix.images.sum())} of {num} images have enough lit, unsaturated values "
+                    f"(needs {MIN_IMAGES})", {"saturated_fraction": matrix.saturated_fraction})
+    fit = factorise(matrix, target[valid])
+    fitted = fit.inliers.sum(axis=1) >= 3
+    fitted_map = np.zeros((height, width), bool)
+    fitted_map[valid] = fitted
+    stats: dict[str, Any] = {"images_used": int(fit.images.sum()), "inlier_fraction": float(fit.inliers.mean()),
+                             "explained": fit.explained, "saturated_fraction": matrix.saturated_fraction}
+    if fitted.sum() < MIN_PIXELS or fit.images.sum() < MIN_IMAGES:
+        return keep(f"too little to fit: {int(fitted.sum())} pixels with 3+ inlier values, "
+                    f"{int(fit.images.sum())} images consistent with one distant light", stats, fitted_map)
+    grid = np.zeros((height, width, 3))
+    grid[fitted_map] = fit.b[fitted]
+    integrability = integrable_frame(grid, fitted_map)
+    stats.update(integrability_gap=integrability.gap, integrability_residual=integrability.residual)
+    if integrability.frame is None:
+        return keep("no integrable frame: the fitted pseudo-normals are degenerate", stats, fitted_map)
+    b = fit.b @ integrability.frame
+    lights = np.linalg.solve(integrability.frame, fit.lights)
+    gbr = gbr_from_prior(b[fitted], target[valid][fitted])
+    b, lights = b @ gbr, np.linalg.solve(gbr, lights)
+    scale, highlight_error = 1.0, None
+    if depth_scale == "highlights":
+        scale, highlight_error = highlight_depth_scale(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                       lights[:, fit.images], max_highlight_error_deg)
+        b, lights = b / np.array([1.0, 1.0, scale]), lights * np.array([[1.0], [1.0], [scale]])
+    normals = np.where(fitted[:, None], unit(b), target[valid])
+    change = np.degrees(np.arccos(np.clip(np.sum(normals * target[valid], axis=1), -1.0, 1.0)))
+    stats.update(gbr=[float(gbr[2, 0] / gbr[0, 0]), float(gbr[2, 1] / gbr[0, 0]), float(gbr[2, 2] / gbr[0, 0])], depth_scale=scale, highlight_error_deg=highlight_error,
+                 change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]))
+    decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
+    if not decision.apply:
+        return keep(decision.reason, stats, fitted_map)
+    out = np.zeros((height, width, 3), np.float32)
+    out[valid] = normals
+    albedo = np.zeros((height, width, 3), np.float32)
+    albedo[valid] = _albedo(images, valid, normals, lights, fit.inliers & fit.images)
+    resolved = lights.T.astype(np.float32)
+    resolved[~fit.images] = np.nan
+    return UncalibratedResult(out, valid, albedo, resolved, fitted_map, True, decision.reason, stats)

@@ -1,0 +1,193 @@
+"""The uncalibrated stage: factorisation, integrability to GBR, the prior's choice, the auto rule, bad input."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from geoprior.eval import mean_angular_error
+from geoprior.eval.runner import run_object
+from geoprior.io.datasets import PSObject
+from geoprior.shading import MIN_IMAGES, MIN_PIXELS, THRESHOLDS, uncalibrated_ps
+from geoprior.shading.factor import factorise, intensity_matrix, unit
+from geoprior.shading.gbr import gbr_from_prior, integrable_frame
+from geoprior.synthetic import render_blob
+
+
+def _noisy(normals, mask, degrees, seed=0, flatten=1.0):
+    """GT normals with per-pixel noise of ``degrees`` per component and depth flattened (n_z x flatten)."""
+    rng = np.random.default_rng(seed)
+    noisy = normals * np.array([1.0, 1.0, flatten]) + np.radians(degrees) * rng.standard_normal(normals.shape)
+    return np.where(mask[..., None], unit(noisy), 0.0)
+
+
+def _lambertian(scene, albedo=0.5):
+    """The blob's geometry and lights, Lambertian with a grey albedo (attached shadows kept), [K, H, W]."""
+    shading = np.clip(np.einsum("hwc,kc->khw", scene.normals, scene.light_dirs), 0, None)
+    return (albedo * shading * scene.light_intensities.mean(1)[:, None, None] * scene.mask).astype(np.float32)
+
+
+def test_integrability_leaves_only_the_gbr_family():
+    scene = render_blob(size=96, num_lights=16, seed=1)
+    mask = scene.mask & (np.linalg.norm(scene.normals, axis=-1) > 0)
+    a = np.random.default_rng(0).standard_normal((3, 3))  # any invertible map: what a factorisation leaves
+    pseudo = np.zeros_like(scene.normals, dtype=np.float64)
+    pseudo[mask] = scene.normals[mask] @ np.linalg.inv(a)
+    assert mean_angular_error(np.where(mask[..., None], unit(pseudo), 0), scene.normals, mask) > 20
+    found = integrable_frame(pseudo, mask, sigma=0.0)
+    assert found.gap > 1000 and found.residual < 0.02  # one clear frame: measured 39168 / 0.005
+    assert integrable_frame(pseudo, mask).gap > 100  # smoothed (the default) it is less exact: 610 measured
+    frame = pseudo[mask] @ found.frame
+    best = gbr_from_prior(frame, scene.normals[mask])  # the GBR member closest to the truth: the truth
+    out = np.zeros_like(pseudo)
+    out[mask] = unit(frame @ best)
+    assert mean_angular_error(out, scene.normals, mask) < 1.0
+    # not a full 3 x 3 fit in disguise: a rotation about z is not a GBR map, and it stays wrong
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    rotated = gbr_from_prior(frame, scene.normals[mask] @ turn)
+    assert mean_angular_error(_grid(unit(frame @ rotated), mask), scene.normals @ turn, mask) > 20
+
+
+def _grid(rows, mask):
+    out = np.zeros(mask.shape + (3,))
+    out[mask] = rows
+    return out
+
+
+def test_a_noisy_flattened_prior_is_sharpened_without_lights():
+    scene = render_blob(size=96, num_lights=16, seed=0)  # textured, glossy: highlights set the depth scale
+    prior = _noisy(scene.normals, scene.mask, 8.0, flatten=1.4)
+    before = mean_angular_error(prior, scene.normals, scene.mask)
+    out = uncalibrated_ps(scene.images, scene.mask, prior)
+    after = mean_angular_error(out.normals, scene.normals, scene.mask)
+    assert out.applied and out.reason.startswith("applied") and after < 0.4 * before  # measured below
+    assert 1.1 < out.depth_scale < 1.6 and out.statistics["integrability_gap"] > THRESHOLDS["integrability_gap"]
+    cos = np.sum(unit(out.lights.astype(np.float64)) * scene.light_dirs, axis=1)
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).mean() < 8.0  # lights in the camera frame, no lights given
+    assert out.albedo is not None and out.albedo.shape == scene.images.shape[1:] and np.isfinite(out.albedo).all()
+    # the recovered albedo follows the blob's texture: correlated with the true one (channel 0) over the object
+    truth = _blob_albedo(scene)
+    corr = np.corrcoef(out.albedo[scene.mask][:, 0], truth[scene.mask][:, 0])[0, 1]
+    assert corr > 0.8
+
+
+def _blob_albedo(scene):
+    """The blob's albedo recovered with its true normals and lights (per channel least squares)."""
+    shading = np.clip(np.einsum("hwc,kc->khw", scene.normals, scene.light_dirs), 0, None)
+    shading = shading[..., None] * scene.light_intensities[:, None, None, :]
+    return np.sum(shading * scene.images, 0) / np.maximum(np.sum(shading**2, 0), 1e-9)
+
+
+def test_highlights_and_shadows_are_left_out_of_the_factorisation():
+    scene = render_blob(size=64, num_lights=16, seed=2)  # glossy (Blinn-Phong), with attached shadows
+    matrix = intensity_matrix(scene.images, scene.mask)
+    start = unit(_noisy(scene.normals, scene.mask, 12.0)[scene.mask])
+    robust, kept_all = factorise(matrix, start), factorise(matrix, start, spread=np.inf)
+    assert robust.inliers.mean() < kept_all.inliers.mean() < matrix.usable.mean() + 1e-9
+    truth = scene.normals[scene.mask]
+
+    def error(fit):  # the best 3 x 3 map to the truth: what is left is the fit's own error
+        b = unit(fit.b)
+        return np.degrees(np.arccos(np.clip(np.sum(unit(b @ np.linalg.lstsq(b, truth, rcond=None)[0]) * truth, 1),
+                                            -1, 1))).mean()
+    assert error(robust) < 0.7 * error(kept_all) and error(robust) < 2.5
+
+
+def test_an_image_under_other_lighting_is_left_out_whole():
+    scene = render_blob(size=64, num_lights=16, seed=3)
+    images = _lambertian(scene)
+    rng = np.random.default_rng(1)
+    images[5] = rng.uniform(0.2, 0.5, images[5].shape) * scene.mask  # not one distant light
+    fit = factorise(intensity_matrix(images, scene.mask), unit(scene.normals[scene.mask]))
+    assert not fit.images[5] and fit.images.sum() == 15
+
+
+def test_auto_keeps_the_network_under_lighting_that_is_not_one_distant_light():
+    scene = render_blob(size=64, num_lights=16, seed=4)
+    prior = _noisy(scene.normals, scene.mask, 6.0)
+    rng = np.random.default_rng(2)
+    # room light: a strong ambient term and a weak light that barely moves, as under an environment
+    base = np.array([0.1, 0.2, 0.97])
+    images = []
+    for _ in range(16):
+        light = unit(base + 0.02 * rng.standard_normal(3)) * 0.3
+        images.append(0.5 * (0.7 + np.clip(scene.normals @ light, 0, None)) * scene.mask)
+    images = np.stack(images).astype(np.float32)
+    auto = uncalibrated_ps(images, scene.mask, prior)
+    assert not auto.applied and auto.reason.startswith("kept the network") and auto.albedo is None
+    np.testing.assert_allclose(auto.normals[scene.mask], prior[scene.mask], atol=1e-6)
+    assert auto.statistics["light_spread_deg"] < THRESHOLDS["light_spread_deg"]  # 0.25 measured: one light
+    forced = uncalibrated_ps(images, scene.mask, prior, mode="on")  # "on" applies whatever it fitted
+    assert forced.applied and forced.reason == "applied: shading 'on'"
+
+
+@pytest.mark.parametrize("case", ["few images", "all dark", "few pixels", "saturated", "nan", "no prior"])
+def test_bad_input_returns_the_prior_with_the_reason(case):
+    scene = render_blob(size=48, num_lights=8, seed=5)
+    images, mask, prior = np.rint(scene.images * 255).astype(np.uint8), scene.mask.copy(), scene.normals.copy()
+    expected = {"few images": f"at least {MIN_IMAGES} images", "all dark": "enough lit",
+                "few pixels": f"at least {MIN_PIXELS} object pixels", "saturated": "enough lit",
+                "nan": "enough lit", "no prior": "object pixels"}[case]
+    if case == "few images":
+        images = images[:MIN_IMAGES - 1]
+    elif case == "all dark":
+        images = np.zeros_like(images)
+    elif case == "few pixels":
+        mask = np.zeros_like(mask)
+        mask[22:24, 22:24] = True
+    elif case == "saturated":
+        images = np.full_like(images, 255)
+    elif case == "nan":
+        images = np.full(images.shape, np.nan, np.float32)
+    else:
+        prior = np.zeros_like(prior)
+    out = uncalibrated_ps(images, mask, prior)
+    assert not out.applied and expected in out.reason and np.isfinite(out.normals).all()
+    np.testing.assert_allclose(out.normals[out.mask], prior[out.mask], atol=1e-6)
+    assert out.albedo is None and np.isnan(out.lights).all()
+
+
+def test_holes_unreadable_values_and_shapes():
+    scene = render_blob(size=48, num_lights=16, seed=4)
+    prior = _noisy(scene.normals, scene.mask, 6.0)
+    images = scene.images.copy()
+    images[0, 20, 20] = np.nan  # an unreadable value counts as shadow
+    prior[24, 10:20] = 0.0  # no prior there: left out of the result's mask
+    out = uncalibrated_ps(images, scene.mask, prior, mode="on")
+    assert out.applied and np.isfinite(out.normals).all() and not out.mask[24, 10:20].any()
+    assert mean_angular_error(out.normals, scene.normals, out.mask) < mean_angular_error(prior, scene.normals,
+                                                                                          out.mask)
+    with pytest.raises(ValueError, match="must be"):
+        uncalibrated_ps(images, scene.mask[:-1], prior)
+    with pytest.raises(ValueError, match="mode"):
+        uncalibrated_ps(images, scene.mask, prior, mode="sometimes")
+
+
+class _Network:
+    """A stand-in Predictor: returns ``normals`` for the first K images, as Predictor.predict does."""
+
+    def __init__(self, normals, mask):
+        self.normals, self.mask = normals.astype(np.float32), mask
+
+    def predict(self, images, mask, *, seed, max_images):
+        count = len(images) if max_images is None else max_images
+        return SimpleNamespace(normals=self.normals, mask=self.mask, indices=np.arange(count), time_s=0.0)
+
+
+def test_run_object_shading_modes():
+    scene = render_blob(size=64, num_lights=16, seed=0)
+    obj = PSObject(name="blob", images=scene.images, mask=scene.mask, normal_gt=scene.normals, bit_depth=32)
+    prior = _noisy(scene.normals, scene.mask, 8.0, flatten=1.3)
+    net = _Network(prior, scene.mask)
+    off = run_object(obj, "geounips", predictor=net, shading="off")
+    auto = run_object(obj, "geounips", predictor=net)  # the default
+    on = run_object(obj, "geounips", predictor=net, refine_shading=True)  # the old switch: "on"
+    assert off.refinement is None and off.shading == "off"
+    assert auto.shading == "auto" and auto.refinement.applied and auto.mae < 0.5 * off.mae
+    assert on.shading == "on" and on.refinement.applied and abs(on.mae - auto.mae) < 1e-6
+    short = run_object(obj, "geounips", predictor=net, k=4)  # below 6 images: the network, with the reason
+    assert not short.refinement.applied and "at least 6 images" in short.refinement.reason
+    assert abs(short.mae - off.mae) < 1e-6
+    with pytest.raises(ValueError, match="means shading='on'"):
+        run_object(obj, "geounips", predictor=net, shading="off", refine_shading=True)
+    with pytest.raises(ValueError, match="unknown shading"):
+        run_object(obj, "geounips", predictor=net, shading="maybe")
