@@ -121,7 +121,8 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
                 normals, elapsed = refined.normals, network.time_s + time.perf_counter() - start
                 entry["by_k"][f"K={k}"] = {"applied": refined.applied, "depth_scale": refined.depth_scale}
             else:
-                result = run_object(obj, name, predictor=predictor, k=None if k == 16 else k, seed=seed)
+                result = run_object(obj, name, predictor=predictor, k=None if k == 16 else k, seed=seed,
+                                    shading="off")  # the network alone; "geounips+shading" adds the stage
                 normals, elapsed = result.normals, result.time_s
                 network = result if name == "geounips" else network
             err = angular_error_map(normals, scene.normals, scene.mask)

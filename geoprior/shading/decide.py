@@ -18,7 +18,7 @@ __all__ = ["THRESHOLDS", "Decision", "decide", "light_statistics"]
 
 #: Bounds of the auto decision: integrability_gap at least, light_intensity_spread at most, light_spread_deg at
 #: least, lights_below_fraction at most.
-THRESHOLDS = {"integrability_gap": 5.0, "light_intensity_spread": 0.6, "light_spread_deg": 8.0,
+THRESHOLDS = {"integrability_gap": 4.5, "light_intensity_spread": 0.6, "light_spread_deg": 8.0,
               "lights_below_fraction": 0.2}
 
 

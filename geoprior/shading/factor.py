@@ -78,6 +78,19 @@ def _outer(x: np.ndarray) -> np.ndarray:
     return (x[:, :, None] * x[:, None, :]).reshape(len(x), 9)
 
 
+def _solve3(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Batched 3 x 3 solves by cofactors (gram [N, 3, 3] symmetric positive semi-definite, rhs [N, 3]);
+    several times faster than ``np.linalg.solve`` for many small systems; singular systems give 0."""
+    a, b, c = gram[:, 0, 0], gram[:, 0, 1], gram[:, 0, 2]
+    d, e, f = gram[:, 1, 1], gram[:, 1, 2], gram[:, 2, 2]
+    cof = np.stack([d * f - e * e, c * e - b * f, b * e - c * d, a * f - c * c, b * c - a * e, a * d - b * b], 1)
+    det = a * cof[:, 0] + b * cof[:, 1] + c * cof[:, 2]
+    inv = np.divide(1.0, det, out=np.zeros_like(det), where=np.abs(det) > 1e-30)
+    x, y, z = rhs[:, 0], rhs[:, 1], rhs[:, 2]
+    return np.stack([cof[:, 0] * x + cof[:, 1] * y + cof[:, 2] * z, cof[:, 1] * x + cof[:, 3] * y + cof[:, 4] * z,
+                     cof[:, 2] * x + cof[:, 4] * y + cof[:, 5] * z], 1) * inv[:, None]
+
+
 def solve_lights(intensity: np.ndarray, weights: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Weighted least squares per image: L [3, K] from I [P, K], W [P, K], B [P, 3]."""
     gram = (weights.T @ _outer(b)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
@@ -89,7 +102,7 @@ def solve_normals(intensity: np.ndarray, weights: np.ndarray, lights: np.ndarray
     """Weighted least squares per pixel: B [P, 3] from I [P, K], W [P, K], L [3, K]."""
     gram = (weights @ _outer(lights.T)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
     rhs = (weights * intensity) @ lights.T  # [P, 3]
-    return np.linalg.solve(gram, rhs[..., None])[..., 0]
+    return _solve3(gram, rhs)
 
 
 @dataclass(frozen=True)
