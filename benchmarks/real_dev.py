@@ -40,7 +40,8 @@ def _blob_timing(predictor: Predictor, folder: Path) -> tuple[float, float, floa
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1] / "../shared/real_dev/diligent_crop")
+    parser.add_argument("--data", type=Path,
+                        default=Path(__file__).resolve().parents[1] / "../shared/real_dev/diligent_crop")
     parser.add_argument("--ks", default="1,4,16")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-timing", action="store_true", help="skip the 512² blob timing row")
@@ -68,7 +69,8 @@ def main() -> None:
             sums[k] += [net.mae, auto.mae, ls]
     for k in ks:
         mean = sums[k] / len(OBJECTS)
-        print(f"| **mean** | {k} | {mean[0]:.2f} | {mean[1]:.2f} | | {'n/a' if np.isnan(mean[2]) else f'{mean[2]:.2f}'} |")
+        ls = "n/a" if np.isnan(mean[2]) else f"{mean[2]:.2f}"
+        print(f"| **mean** | {k} | {mean[0]:.2f} | {mean[1]:.2f} | | {ls} |")
     if not args.no_timing:
         import tempfile
         with tempfile.TemporaryDirectory() as tmp:

@@ -49,7 +49,8 @@ def decide(stats: dict[str, Any]) -> Decision:
     gap, strength = stats["integrability_gap"], stats["light_intensity_spread"]
     if gap < t["integrability_gap"]:
         return Decision(False, f"kept the network: integrability gap {gap:.2f} < {t['integrability_gap']} "
-                               "(no one clear integrable frame: not one distant light per image, or too little shading)")
+                               "(no one clear integrable frame: not one distant light per image, or too little "
+                               "shading)")
     if strength > t["light_intensity_spread"]:
         return Decision(False, f"kept the network: fitted light strengths spread {strength:.2f} > "
                                f"{t['light_intensity_spread']} (inconsistent lights)")

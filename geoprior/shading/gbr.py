@@ -129,7 +129,7 @@ def gbr_from_prior(f: np.ndarray, prior: np.ndarray, *, iterations: int = 5) -> 
         normals = unit(apply_gbr(f, *params))
         sign = 1.0 if np.sum(normals * p) >= 0 else -1.0
         angle = np.arccos(np.clip(np.sum(sign * normals * p, axis=1), -1.0, 1.0))
-        weights = 1.0 / (1.0 + (angle / (np.radians(15.0))) ** 2)
+        weights = 1.0 / (1.0 + (angle / np.radians(15.0)) ** 2)
     sign = 1.0 if np.sum(unit(apply_gbr(f, *params)) * p) >= 0 else -1.0  # the cross product fixes M up to sign
     return sign * gbr_matrix(*params)
 

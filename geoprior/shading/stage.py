@@ -153,7 +153,8 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         b, lights = b / np.array([1.0, 1.0, scale]), lights * np.array([[1.0], [1.0], [scale]])
     normals = np.where(fitted[:, None], unit(b), target[valid])
     change = np.degrees(np.arccos(np.clip(np.sum(normals * target[valid], axis=1), -1.0, 1.0)))
-    stats.update(gbr=[float(gbr[2, 0] / gbr[0, 0]), float(gbr[2, 1] / gbr[0, 0]), float(gbr[2, 2] / gbr[0, 0])], depth_scale=scale, highlight_error_deg=highlight_error,
+    mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
+    stats.update(gbr=[mu, nu, lam], depth_scale=scale, highlight_error_deg=highlight_error,
                  change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]))
     decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
     if not decision.apply:
