@@ -114,8 +114,10 @@ PERSPECTIVE_SIZE = {"fft": 192, "poisson": 96, "bini": 384}  # image side; the b
 
 @pytest.mark.parametrize("method", ["fft", "poisson", "bini"])
 def test_orthographic_hemisphere_and_surface_of_revolution(method: str) -> None:
+    # bini: the render-tuned scheme; the default's one-sided rim residuals miss the bound (next test)
+    scheme = "sharp" if method == "bini" else "geoprior"
     for truth in (hemisphere(HEMISPHERE_SIZE[method]), revolution(64)):
-        surface = integrate(truth.normals, truth.mask, OrthographicCamera(), method)
+        surface = integrate(truth.normals, truth.mask, OrthographicCamera(), method, scheme=scheme)
         assert rel_rmse(surface, truth) <= BOUND, (truth.name, method, rel_rmse(surface, truth))
         assert np.isnan(surface.depth[~truth.mask]).all() and np.isfinite(surface.depth[truth.mask]).all()
         assert surface.iterations >= 1 and np.isfinite(surface.energy)
@@ -126,9 +128,13 @@ def test_least_squares_is_exact_on_a_sphere_and_the_paper_scheme_is_not() -> Non
     exact = integrate(truth.normals, truth.mask, method="poisson")
     assert rel_rmse(exact, truth) < 1e-6  # edge normals: exact for circular sections, at any size
     plain = integrate(truth.normals, truth.mask, method="bini", scheme="paper")  # one-sided
-    # measured 4.1 %: one-sided differences are biased at the steep rim (refinement removes it at 128 px)
-    assert plain.converged and 0.02 <= rel_rmse(plain, truth) <= 0.05
+    # measured 1.81 %: one-sided differences are biased at the steep rim
+    assert plain.converged and 0.012 <= rel_rmse(plain, truth) <= 0.025
     assert plain.iterations == len(plain.energies) and plain.iterations > 1
+    # the default keeps the paper's rim weights: measured 1.15 % at 128 px (the render-tuned scheme: < 0.5 %)
+    big = hemisphere(128)
+    default = integrate(big.normals, big.mask, method="bini")
+    assert 0.008 <= rel_rmse(default, big) <= 0.015
 
 
 @pytest.mark.parametrize("method", ["fft", "poisson", "bini"])
@@ -148,13 +154,15 @@ def test_perspective_sphere_at_600_px(method: str) -> None:
 def test_bilateral_keeps_the_box_edge_least_squares_smears(size: int) -> None:
     truth = plane_with_box(size)
     smooth = integrate(truth.normals, truth.mask, method="poisson")
-    bilateral = integrate(truth.normals, truth.mask, method="bini", k=2.0)
+    bilateral = integrate(truth.normals, truth.mask, method="bini", k=2.0, scheme="sharp")
     e_lsq, e_bini = rel_rmse(smooth, truth), rel_rmse(bilateral, truth)
-    # measured 8.6x, 16.4x and 30.8x; the paper's scheme: 2.1x, 2.1x, 0.9x; at 512 px ours also loses
-    # (docs/performance.md)
+    # measured 8.6x, 16.4x and 30.8x; at 512 px it also loses (docs/performance.md)
     assert e_bini * 5 <= e_lsq, (e_bini, e_lsq)
-    paper = integrate(truth.normals, truth.mask, method="bini", scheme="paper")
-    assert rel_rmse(paper, truth) > 2 * e_bini  # what the scheme's changes buy
+    # Cao et al.'s iterations (the paper's scheme and the default) do not keep this step: measured 1.07-1.09x
+    # least squares' error, the default 1.10-1.11x. The trade-off for real normals (docs/performance.md).
+    for scheme in ("paper", "geoprior"):
+        e = rel_rmse(integrate(truth.normals, truth.mask, method="bini", scheme=scheme), truth)
+        assert 0.8 * e_lsq <= e <= 1.2 * e_lsq and e > 2 * e_bini, (scheme, e, e_lsq)
     assert not smooth.discontinuity.any()
 
 
@@ -167,13 +175,15 @@ def test_components_and_holes_are_solved_separately() -> None:
     ring_mask = ring.mask & ~hole
     normals[ring_mask] = ring.normals[ring_mask]
     mask |= ring_mask
-    for method in ("fft", "poisson", "bini"):
-        surface = integrate(normals, mask, method=method)
+    # small spheres: coarse rims; the default bini's one-sided rim residuals: measured 0.8 % and 5.3 %
+    for method, scheme, bound in (("fft", "geoprior", 0.03), ("poisson", "geoprior", 0.03), ("bini", "sharp", 0.03),
+                                  ("bini", "geoprior", 0.07)):
+        surface = integrate(normals, mask, method=method, scheme=scheme)
         assert surface.num_components == 3
         assert np.isfinite(surface.depth[mask]).all() and np.isnan(surface.depth[~mask]).all()
         for part in (a, b):
             assert np.nanmin(surface.depth[part.mask]) == 0.0  # each component's own offset
-            assert rel_rmse(surface, part) <= 0.03, method  # small spheres: coarse rims
+            assert rel_rmse(surface, part) <= bound, (method, scheme)
 
 
 def test_round_trip_normals_depth_normals() -> None:
@@ -191,7 +201,7 @@ def test_round_trip_normals_depth_normals() -> None:
 
 def test_mesh_ply_and_obj_reread(tmp_path: Path) -> None:
     truth = plane_with_box(48)
-    surface = integrate(truth.normals, method="bini")
+    surface = integrate(truth.normals, method="bini", scheme="sharp")  # cuts the box's walls (the default: none)
     assert surface.cut_u.any() or surface.cut_v.any()
     colors = np.random.default_rng(0).random((48, 48, 3)).astype(np.float32)
     surface.write_mesh(tmp_path / "m.ply", colors)
@@ -347,6 +357,36 @@ def test_bilateral_raises_when_it_does_not_converge() -> None:
     truth = plane_with_box(32)
     with pytest.raises(ConvergenceError, match="did not converge in 2 iterations"):
         integrate(truth.normals, method="bini", max_iter=2, tol=1e-12)
+
+
+@pytest.mark.parametrize("scheme", ["geoprior", "paper", "sharp"])
+def test_reported_iterations_are_the_reweighting_iterations_run(scheme: str) -> None:
+    # issue 24: max_iter 3 reported 4 (the refinement solve was counted); measured 1 / 1 / 3 iterations
+    truth = plane_with_box(32)
+    calls: list[int] = []
+    surface = integrate(truth.normals, method="bini", scheme=scheme, max_iter=3, tol=0.9,
+                        callback=lambda i, e: calls.append(i))
+    assert 1 <= surface.iterations <= 3 and calls == list(range(1, surface.iterations + 1))
+    assert len(surface.energies) == surface.iterations
+
+
+def test_conjugate_gradients_repeat_scipy_step_for_step() -> None:
+    from scipy.sparse import linalg
+
+    from geoprior.surface.linear import conjugate_gradients
+
+    rng = np.random.default_rng(1)
+    matrix = _grid_laplacian(40, 10 ** rng.uniform(-2, 0, 2 * 40 * 39))
+    rhs, x0 = rng.standard_normal(1600), rng.standard_normal(1600)
+    inv = 1.0 / matrix.diagonal()
+    steps = [0]
+    reference, info = linalg.cg(matrix, rhs, x0=x0, rtol=1e-3, atol=0.0, maxiter=500,
+                                M=linalg.LinearOperator(matrix.shape, matvec=lambda r: inv * r),
+                                callback=lambda _: steps.__setitem__(0, steps[0] + 1))
+    ours, count, converged = conjugate_gradients(matrix, rhs, x0, 1e-3, 500, lambda r: inv * r)
+    assert info == 0 and converged and count == steps[0] > 5
+    np.testing.assert_array_equal(ours, reference)  # the paper's loose solves depend on the exact iterates
+    assert np.linalg.norm(matrix @ ours - rhs) < 1e-3 * np.linalg.norm(rhs)
 
 
 def _grid_laplacian(n: int, weights: np.ndarray):

@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import contextlib
 import logging
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
 
-__all__ = ["AMG_SETUP_ITERATIONS", "ConvergenceError", "SparseSolver", "import_scipy"]
+__all__ = ["AMG_SETUP_ITERATIONS", "ConvergenceError", "SparseSolver", "conjugate_gradients", "import_scipy"]
 
 _logger = logging.getLogger(__name__)
 
@@ -62,6 +63,39 @@ def _one_blas_thread():
     except ImportError:
         return contextlib.nullcontext()
     return threadpool_limits(limits=1, user_api="blas")
+
+
+def conjugate_gradients(matrix, rhs: np.ndarray, x0: np.ndarray | None, rtol: float, maxiter: int,
+                        precondition: Callable[..., np.ndarray]) -> tuple[np.ndarray, int, bool]:
+    """Preconditioned CG on ``matrix`` [N, N] (SPD): (x [N], steps, converged), stopped when the residual is
+    below ``rtol * |rhs|``. The arithmetic of scipy's ``cg`` step for step (so the same iterates, which the
+    paper's loose-tolerance solves depend on), without its per-step allocations; ``precondition(r)`` -> M r."""
+    b_norm = float(np.linalg.norm(rhs))
+    if b_norm == 0:
+        return rhs.copy(), 0, True
+    atol = rtol * b_norm
+    x = np.zeros_like(rhs) if x0 is None else np.array(x0, dtype=np.float64)
+    r = rhs - matrix @ x if x.any() else rhs.copy()
+    p, q, step = np.empty_like(r), np.empty_like(r), np.empty_like(r)
+    rho_prev = 0.0
+    for iteration in range(maxiter):
+        if np.linalg.norm(r) < atol:
+            return x, iteration, True
+        z = precondition(r)
+        rho = float(np.dot(r, z))
+        if iteration:
+            p *= rho / rho_prev
+            p += z
+        else:
+            p[:] = z
+        np.copyto(q, matrix @ p)
+        alpha = rho / float(np.dot(p, q))
+        np.multiply(p, alpha, out=step)
+        x += step
+        np.multiply(q, alpha, out=step)
+        r -= step
+        rho_prev = rho
+    return x, maxiter, bool(np.linalg.norm(r) < atol)
 
 
 class SparseSolver:
@@ -108,30 +142,27 @@ class SparseSolver:
                 raise ConvergenceError("sparse LU produced NaN/Inf (singular system)")
             return y, 1
         if backend == "amg":
-            preconditioner = self._amg(matrix)
+            precondition = self._amg(matrix).matvec
             maxiter = self.maxiter or 400
         else:
             diag = matrix.diagonal()
             inv = np.where(diag > 0, 1.0 / np.where(diag > 0, diag, 1.0), 1.0)
-            preconditioner = linalg.LinearOperator((N, N), matvec=lambda x: inv * x, dtype=np.float64)
+
+            def precondition(r: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+                return np.multiply(inv, r, out=out)
+
             maxiter = self.maxiter or int(20 * np.sqrt(N) + 200)
-        count = [0]
-
-        def callback(_: np.ndarray) -> None:
-            count[0] += 1
-
-        y, info = linalg.cg(matrix, rhs, x0=x0, rtol=rtol, atol=0.0, maxiter=maxiter, M=preconditioner,
-                            callback=callback)
-        self.total_iterations += count[0]
-        if info != 0 or not np.isfinite(y).all():
+        y, count, converged = conjugate_gradients(matrix, rhs, x0, rtol, maxiter, precondition)
+        self.total_iterations += count
+        if not converged or not np.isfinite(y).all():
             raise ConvergenceError(f"conjugate gradients ({backend}) did not reach rtol {rtol:g} in {maxiter} "
                                    "iterations")
         if backend == "amg":
             if self._fresh:
-                self._iters_at_build, self._fresh = count[0], False
-            elif count[0] - self._iters_at_build > AMG_SETUP_ITERATIONS:
+                self._iters_at_build, self._fresh = count, False
+            elif count - self._iters_at_build > AMG_SETUP_ITERATIONS:
                 self._hierarchy = None  # the extra iterations cost more than a new hierarchy: rebuild next solve
-        return y, count[0]
+        return y, count
 
     def _amg(self, matrix):
         import pyamg

@@ -33,6 +33,9 @@ _logger = logging.getLogger(__name__)
 
 BackFacing = Literal["error", "clamp"]
 
+#: Normals within this of unit length are used as they are (a 16-bit decode is within 5e-5): Cao et al.'s
+#: re-weighting is sensitive at that level (DiLiGenT harvest 1.84 mm as decoded, 1.93 renormalised).
+UNIT_TOLERANCE = 1e-3
 #: Normals whose facing component is below -this are "facing away" (beyond 8/16-bit quantisation of a grazing one).
 BACK_FACING_TOLERANCE = 0.05
 
@@ -42,12 +45,16 @@ class GradientField:
     """Per-pixel equations ``facing * dy/du = b_u``, ``facing * dy/dv = b_v`` (float64 [H, W] each, 0 outside).
 
     unit: factor from y to the camera's natural unknown (1 orthographic, f = sqrt(fx fy) perspective).
+    scale_u, scale_v: factor from these equations to Cao et al.'s, whose perspective unknown is log(depth) and
+    whose equation along u (v) carries fx (fy): fx / f and fy / f (1 orthographic). Scheme "paper" solves theirs.
     """
 
     facing: np.ndarray
     b_u: np.ndarray
     b_v: np.ndarray
     unit: float
+    scale_u: float = 1.0
+    scale_v: float = 1.0
 
 
 def _facing(normals: np.ndarray, camera: Camera) -> np.ndarray:
@@ -72,7 +79,7 @@ def check_normals(
     """Validate a normal map and return (unit normals [H, W, 3] float64 (0 outside), mask [H, W] bool, report).
 
     mask None: the pixels with a finite, non-zero normal. Inside the mask, NaN/Inf or zero-length normals are
-    refused; other lengths are *normalised* (report["renormalised"] counts those off by more than 1e-3).
+    refused; lengths off by more than UNIT_TOLERANCE are *normalised* (report["renormalised"] counts them).
     Normals facing away from the camera (facing < -0.05) are refused with ``back_facing="error"``, or tilted to
     grazing with ``"clamp"`` (report["clamped"]); slightly negative ones (quantised grazing normals) are always
     clamped. Errors are ValueError naming ``source`` / ``mask_source``.
@@ -108,9 +115,9 @@ def check_normals(
     if not mask.any():
         what = mask_source if mask_source != "mask" else f"{source} (no valid normal)"
         raise ValueError(f"{what}: the mask is empty, nothing to integrate")
-    report = {"pixels": int(mask.sum()),
-              "renormalised": int((mask & (np.abs(length - 1) > 1e-3)).sum()), "clamped": 0}
-    unit = normals * (mask / np.where(mask, length, 1.0))[:, :, None]  # unit inside, 0 outside
+    off = mask & (np.abs(length - 1) > UNIT_TOLERANCE)
+    report = {"pixels": int(mask.sum()), "renormalised": int(off.sum()), "clamped": 0}
+    unit = normals * (mask / np.where(off, length, 1.0))[:, :, None]  # unit inside, 0 outside
     if report["renormalised"]:
         _logger.info("%s: normalised %d non-unit normals", source, report["renormalised"])
 
@@ -148,13 +155,15 @@ def gradient_field(normals: np.ndarray, mask: np.ndarray, camera: Camera) -> Gra
     nx, ny, nz = normals[:, :, 0], normals[:, :, 1], normals[:, :, 2]
     if isinstance(camera, OrthographicCamera):
         facing, b_u, b_v, unit = nz.copy(), -nx, ny.copy(), 1.0
+        scale_u = scale_v = 1.0
     elif isinstance(camera, PerspectiveCamera):
         unit = float(np.sqrt(camera.fx * camera.fy))
         rays = camera.rays(normals.shape[:2])  # ray_z = 1, as the equation needs
         facing = -np.sum(normals * np.array([1.0, -1.0, -1.0]) * rays, axis=2)
         b_u, b_v = nx * (unit / camera.fx), -ny * (unit / camera.fy)
+        scale_u, scale_v = camera.fx / unit, camera.fy / unit
     else:
         raise TypeError(f"camera must be an OrthographicCamera or PerspectiveCamera, got {type(camera).__name__}")
     zero = ~mask
     facing = np.where(zero, 0.0, np.maximum(facing, 0.0))
-    return GradientField(facing, np.where(zero, 0.0, b_u), np.where(zero, 0.0, b_v), unit)
+    return GradientField(facing, np.where(zero, 0.0, b_u), np.where(zero, 0.0, b_v), unit, scale_u, scale_v)
