@@ -34,21 +34,27 @@ def _sphere(size: int):
 SURFACES = {"revolution": revolution, "box": plane_with_box, "hemisphere": hemisphere, "sphere": _sphere}
 
 
+def print_header() -> None:
+    """The command, date and machine (with its load) above a benchmark's table."""
+    print(f"command : {' '.join([os.path.basename(sys.executable), *sys.argv])}")
+    print(f"date    : {datetime.date.today().isoformat()}")
+    print(f"machine : {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPU(s), "
+          f"load {os.getloadavg()[0]:.1f}")
+    print()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="128,256,512")
     parser.add_argument("--methods", default="fft,poisson,bini")
     parser.add_argument("--k", type=float, default=2.0)
     parser.add_argument("--solver", default="auto")
-    parser.add_argument("--scheme", default="geoprior", choices=("geoprior", "paper"), help="bilateral scheme")
+    parser.add_argument("--scheme", default="geoprior", choices=("geoprior", "paper", "sharp"),
+                        help="bilateral scheme")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--surfaces", default="revolution", help="comma list of: " + ", ".join(SURFACES))
     args = parser.parse_args(argv)
-    print(f"command : {' '.join([os.path.basename(sys.executable), *sys.argv])}")
-    print(f"date    : {datetime.date.today().isoformat()}")
-    print(f"machine : {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPU(s), "
-          f"load {os.getloadavg()[0]:.1f}")
-    print()
+    print_header()
     print("| surface | size | method | masked px | time (s) | iterations | solver | peak MiB | bytes/px "
           "| RMSE % range |")
     print("|---|---|---|---|---|---|---|---|---|---|")

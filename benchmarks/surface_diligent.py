@@ -1,7 +1,7 @@
 """Bilateral integration on DiLiGenT's ground-truth normal maps, scored as Cao et al. (ECCV 2022) score it.
 
     python benchmarks/surface_diligent.py [--data ../shared/real_dev/diligent_depth] [--objects cat,reading,harvest]
-                                          [--schemes paper,geoprior] [--reader float64|geoprior]
+                                          [--schemes paper,geoprior,sharp] [--reader float64|geoprior]
 
 Perspective (the folder's K.txt), k = 2, tol 1e-4, max_iter 150; the score is the mean absolute depth error in mm
 over the mask after scaling the estimate by the median of ground truth / estimate. Prints one row per object and
@@ -14,9 +14,6 @@ does. Not a test.
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -59,11 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--schemes", default="paper,geoprior")
     parser.add_argument("--reader", choices=("float64", "geoprior"), default="float64")
     args = parser.parse_args(argv)
-    print(f"command : {' '.join([os.path.basename(sys.executable), *sys.argv])}")
-    print(f"date    : {datetime.date.today().isoformat()}")
-    print(f"machine : {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPU(s), "
-          f"load {os.getloadavg()[0]:.1f}")
-    print()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from surface import print_header  # benchmarks/surface.py
+
+    print_header()
     print("| object | scheme | MADE (mm) | authors (mm) | iterations | CG steps | time (s) | CPU (s) |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     totals: dict[str, list[float]] = {}

@@ -20,8 +20,8 @@ DiLiGenT cat / reading / harvest at 0.103 / 0.326 / 3.36 mm instead of the publi
 
 ``scheme="paper"`` stops there. ``scheme="geoprior"`` (the default) adds one more solve (the same solver, warm-
 started; solved exactly instead, harvest lands on 2.16 mm instead of 1.84) with the same weights, in which every
-*smooth* edge uses the edge normal instead of its two one-sided residuals: one residual ``F (y[q] - y[p]) - B`` with ``F = (facing_p + facing_q) / 2``, ``B = (b_p + b_q) / 2``,
-i.e. the tangent of n_p + n_q, exact wherever the surface's section along the edge is a circular arc (spheres,
+*smooth* edge uses the edge normal instead of its two one-sided residuals: one residual ``F (y[q] - y[p]) - B``
+with ``F = (facing_p + facing_q) / 2``, ``B = (b_p + b_q) / 2``, i.e. the tangent of n_p + n_q, exact wherever the surface's section along the edge is a circular arc (spheres,
 under both cameras) and second-order elsewhere, where one-sided residuals are first-order and biased at a
 sphere's rim. An edge is smooth when the converged step agrees with the edge normal's within SMOOTH_TOLERANCE
 pixels; steps that only the one-sided residuals explain (occluding contours, the foot of a wall) keep their

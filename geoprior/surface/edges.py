@@ -18,7 +18,8 @@ CUT_WEIGHT = 0.1
 #: ... and the depth difference disagrees with both pixels' normals by more than this (pixel units).
 CUT_RESIDUAL = 1.0
 #: scheme "geoprior": an edge is smooth when its step and the edge normal's differ by at most this (pixels). Chosen
-#: on DiLiGenT cat / reading (0.5: 0.085 / 0.224 mm, 0.1: 0.062 / 0.220), harvest 1.87 mm at 0.1.
+#: on DiLiGenT cat / reading / harvest: 0.1 gives 0.064 / 0.249 / 1.836 mm, 0.5 0.085 / 0.224 / 1.849 (normals
+#: renormalised), against the paper's 0.074 / 0.256 / 1.838.
 SMOOTH_TOLERANCE = 0.1
 
 

@@ -181,8 +181,8 @@ def integrate(
 
     camera: :class:`OrthographicCamera` (default) or :class:`PerspectiveCamera`. method: "bini" (stiffness ``k``;
     ``scheme``: "geoprior" (default: Cao et al.'s iterations, then edge normals on smooth edges), "paper"
-    (Cao et al. as published) or "sharp" (tuned on renders), see geoprior/surface/bini.py; stops when the energy's relative change is
-    below ``tol``; :class:`ConvergenceError` after ``max_iter``),
+    (Cao et al. as published) or "sharp" (tuned on renders), see geoprior/surface/bini.py; stops when the
+    energy's relative change is below ``tol``; :class:`ConvergenceError` after ``max_iter``),
     "poisson" (masked least squares) or "fft" (DCT on each component's bounding box). solver: sparse backend of
     bini/poisson ("auto", "direct", "amg", "cg"). back_facing: "error" or "clamp" (see :func:`check_normals`).
     callback(iteration, energy): progress of bini. source / mask_source: names used in error messages.
