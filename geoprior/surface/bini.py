@@ -2,8 +2,8 @@
 
 Bilateral integration is written from the paper's equations. Every masked pixel p has, per image axis, a
 *forward* residual ``facing_p (y[next] - y[p]) - b_p`` and a *backward* one ``facing_p (y[p] - y[prev]) - b_p``
-(see :mod:`geoprior.surface.normals`; scheme "paper" multiplies each axis by the factor that makes them Cao et
-al.'s log-depth equations, ``GradientField.scale_u`` / ``scale_v``), weighted ``w_p`` and ``1 - w_p``. A side
+(see :mod:`geoprior.surface.normals`; bilateral integration multiplies each axis by the factor that makes them
+Cao et al.'s log-depth equations, ``GradientField.scale_u`` / ``scale_v``), weighted ``w_p`` and ``1 - w_p``. A side
 whose neighbour is outside the mask is a zero row of the paper's one-sided difference operator: its residual is
 the constant ``-b_p``, in the energy but not in the solve. Starting from y = 0 and weights 1/2, each iteration
 
@@ -21,15 +21,15 @@ DiLiGenT cat / reading / harvest at 0.103 / 0.326 / 3.36 mm instead of the publi
 ``scheme="paper"`` stops there. ``scheme="geoprior"`` (the default) adds one more solve (the same solver, warm-
 started; solved exactly instead, harvest lands on 2.16 mm instead of 1.84) with the same weights, in which every
 *smooth* edge uses the edge normal instead of its two one-sided residuals: one residual ``F (y[q] - y[p]) - B``
-with ``F = (facing_p + facing_q) / 2``, ``B = (b_p + b_q) / 2``, i.e. the tangent of n_p + n_q, exact wherever the surface's section along the edge is a circular arc (spheres,
-under both cameras) and second-order elsewhere, where one-sided residuals are first-order and biased at a
-sphere's rim. An edge is smooth when the converged step agrees with the edge normal's within SMOOTH_TOLERANCE
-pixels; steps that only the one-sided residuals explain (occluding contours, the foot of a wall) keep their
-bilateral weights. A looser rule (same sign and within a factor 3, tuned on renders) smoothed real depth steps
-away: cat 0.24 mm instead of 0.06.
+with ``F = (facing_p + facing_q) / 2``, ``B = (b_p + b_q) / 2``, i.e. the tangent of n_p + n_q, exact wherever
+the surface's section along the edge is a circular arc (spheres, under both cameras) and second-order elsewhere,
+where one-sided residuals are first-order and biased at a sphere's rim. An edge is smooth when the converged
+step agrees with the edge normal's within SMOOTH_TOLERANCE pixels; steps that only the one-sided residuals
+explain (occluding contours, the foot of a wall) keep their bilateral weights. A looser rule (same sign and
+within a factor 3, tuned on renders) smoothed real depth steps away: cat 0.23 mm instead of 0.064.
 
-``scheme="sharp"`` (:mod:`geoprior.surface.sharp`) is tuned on renders: it keeps the steps of a rendered box
-and the rims of analytic spheres better, and loses on real normal maps.
+``scheme="sharp"`` (:mod:`geoprior.surface.sharp`) is tuned on renders: it keeps the step of a rendered box and
+the rim of a 128² orthographic hemisphere, and loses on real normal maps.
 
 Least squares (the ``"poisson"`` method, ``k = None``) is the edge-normal residual on every edge: one solve.
 Both residuals of an edge act on the same difference, so each edge reduces to one weight ``s_e`` and target. The
