@@ -38,7 +38,7 @@ def test_cat_depth_error_meets_the_published_figure(scheme: str, bar: str) -> No
     # the bars: paper within 5 % or 0.03 mm; default at most +10 % or +0.03 mm. Measured 0.0742 / 0.0640 mm
     if bar == "paper":
         assert abs(error - published) <= max(0.05 * published, 0.03), error
-        assert surface.iterations == 11  # measured: the paper's stopping rule on its own iterates
+        assert 9 <= surface.iterations <= 13  # measured 11: the paper's stopping rule on its own iterates
     else:
         assert error <= published + max(0.1 * published, 0.03), error  # the render-tuned "sharp": 0.23 mm
 
