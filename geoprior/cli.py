@@ -41,6 +41,7 @@ from geoprior.eval.runner import (
     records_to_json,
     records_to_table,
     run_object,
+    shading_mode,
 )
 from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
 from geoprior.io.datasets import PSObject, input_fingerprint, read_object
@@ -50,7 +51,7 @@ from geoprior.models import GeoUniPS, infer_preset, list_presets, match_presets
 from geoprior.models.pretrained import closest_preset, problem_summary, read_geounips_state_dict
 from geoprior.precision import PRECISIONS
 from geoprior.predict import Predictor
-from geoprior.refine import MIN_REFINE_IMAGES, ShadingRefinement
+from geoprior.shading import MIN_IMAGES, THRESHOLDS
 
 __all__ = ["build_parser", "default_checkpoint", "load_model", "main"]
 
@@ -220,7 +221,12 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
             "frame": layout_frame(args.layout, args.frame), "layout": args.layout,
-            "refine_shading": bool(args.refine_shading), **source}
+            "shading": _shading_mode(args), **source}
+
+
+def _shading_mode(args: argparse.Namespace) -> str:
+    """The uncalibrated stage's mode from ``--shading`` / ``--refine-shading`` (:func:`shading_mode`)."""
+    return shading_mode(getattr(args, "method", "geounips"), args.shading, getattr(args, "refine_shading", False))
 
 
 def _object_identity(settings: dict[str, Any], folder: Path) -> dict[str, Any]:
@@ -330,10 +336,12 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         replace = True  # ours, with a file missing: redo it
     obj = read_object(folder)
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
-                        protocol=args.protocol, refine_shading=args.refine_shading)
+                        protocol=args.protocol, shading=_shading_mode(args))
+    stage = result.refinement
+    albedo = stage.albedo if stage is not None and stage.applied else None
     with staging_folder(dest) as tmp:
         written = write_layout(tmp, name, result.normals, result.mask, layout=args.layout, frame=args.frame,
-                               formats=args.format, albedo=getattr(result, "albedo", None), root=out,
+                               formats=args.format, albedo=albedo, root=out,
                                overwrite=replace)
         if result.error is not None:
             written.append(write_error_map(tmp / "error.png", result.error, 90.0, mask=result.eval_mask).name)
@@ -364,7 +372,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "frame": settings["frame"],
             "layout": args.layout,
             "settings": settings,
-            "shading_refinement": _refinement_record(result.refinement),
+            "shading": _shading_record(result.shading, stage),
             "surface": _surface_summary(surface_record),
             "outputs": written + ["result.json"],
         }
@@ -373,14 +381,13 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
     return record, False
 
 
-def _refinement_record(refinement: ShadingRefinement | None) -> dict[str, Any] | None:
-    """The ``predict --refine-shading`` summary in result.json (None without it)."""
-    if refinement is None:
-        return None
-    error = refinement.highlight_error_deg
-    return {"applied": refinement.applied, "change_deg": round(refinement.change_deg, 3),
-            "depth_scale": refinement.depth_scale, "inlier_fraction": round(refinement.inlier_fraction, 4),
-            "highlight_error_deg": None if error is None else round(error, 3)}
+def _shading_record(mode: str | None, stage: Any) -> dict[str, Any]:
+    """What the uncalibrated stage did, in result.json: its mode, whether its normals were kept, why (the
+    statistic that decided), the statistics it read and the bounds of the auto rule."""
+    if stage is None:
+        return {"mode": mode or "off", "applied": False, "reason": "shading off"}
+    return {"mode": mode, "applied": bool(stage.applied), "reason": stage.reason, "statistics": stage.statistics,
+            "thresholds": dict(THRESHOLDS), "albedo": bool(stage.applied and stage.albedo is not None)}
 
 
 def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Namespace) -> dict[str, Any]:
@@ -451,8 +458,8 @@ def _start_processes(args: argparse.Namespace) -> Process:
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
-    if args.refine_shading and args.max_images is not None and args.max_images < MIN_REFINE_IMAGES:
-        raise CLIError(f"--refine-shading needs at least {MIN_REFINE_IMAGES} images, got --max-images "
+    if _shading_mode(args) == "on" and args.max_images is not None and args.max_images < MIN_IMAGES:
+        raise CLIError(f"--shading on / --refine-shading needs at least {MIN_IMAGES} images, got --max-images "
                        f"{args.max_images}")
     layout_frame(args.layout, args.frame)  # a frame the layout's tool cannot read is refused before anything runs
     objects = find_objects(args.input)
@@ -512,7 +519,8 @@ def _write_text_atomic(path: Path, text: str, overwrite: bool) -> None:
 
 def _eval_settings(args: argparse.Namespace, predictor: Predictor | None, source: dict[str, Any]) -> dict[str, Any]:
     """What an object's eval records depend on, stored with them in ``--records``."""
-    settings: dict[str, Any] = {"method": args.method, "k": args.k, "seeds": args.seed, "protocol": args.protocol}
+    settings: dict[str, Any] = {"method": args.method, "k": args.k, "seeds": args.seed, "protocol": args.protocol,
+                                "shading": _shading_mode(args)}
     if predictor is not None:
         settings.update(max_res=predictor.max_res, tile_size=predictor.tile_size, dtype=args.dtype,
                         precision=predictor.precision.name, scalable=predictor.scalable,
@@ -554,7 +562,7 @@ def _eval_object(folder: Path, args: argparse.Namespace, predictor: Predictor | 
             if runs is not None:
                 return runs, True
         runs = list(iter_dataset([folder], args.method, predictor=predictor, ks=args.k, seeds=args.seed,
-                                 protocol=args.protocol, prior=prior))
+                                 protocol=args.protocol, prior=prior, shading=_shading_mode(args)))
     except Exception as err:  # noqa: BLE001 -- one object's failure must not stop the others (or other ranks)
         _logger.debug("%s failed", folder, exc_info=True)
         runs = [ObjectRecord(folder.name, args.method, k, seed, error=f"{type(err).__name__}: {err}")
@@ -602,6 +610,7 @@ def _make_prior(args: argparse.Namespace, device: torch.device):
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    _shading_mode(args)  # a --shading that does not fit --method fails before any work
     objects = find_objects(args.dataset)
     for target in (args.json, args.csv):
         if target is None:
@@ -740,6 +749,14 @@ def _model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None
         group.add_argument("--seed", type=int, default=0, help="image subset and decoder seed (default 0)")
 
 
+def _shading_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--shading", choices=("auto", "on", "off"), default=None,
+                        help="uncalibrated photometric stereo on the network's normals, with no light information "
+                             "(6+ images): auto (default) keeps its normals where the fit says the images support "
+                             "it (one distant light per image), on always, off never; result.json says what ran "
+                             "and why; albedo.png is written when it applied (see docs/demo_model.md)")
+
+
 def _register_plugins(subparsers: argparse._SubParsersAction) -> None:
     for name, module_name in (("render", "geoprior.render.cli"), ("train", "geoprior.train.cli"),
                               ("demo", "geoprior.demo"), ("integrate", "geoprior.surface.cli"),
@@ -779,10 +796,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="redo and replace existing OUTPUT/<object>/ folders (default: keep complete ones of the "
                         "same settings, so a rerun resumes)")
+    _shading_option(p)
     p.add_argument("--refine-shading", action="store_true",
-                   help="refine the network's normals with the images' shading, with no light information (6+ "
-                        "images; for one distant light per image, as in a dark room: it hurts under room or "
-                        "environment lighting; see docs/demo_model.md)")
+                   help="the same as --shading on (kept for older scripts)")
     p.add_argument("--frame", choices=("diligent", "opengl", "opencv"), default=None,
                    help="camera frame of the normals and meshes written (default: the layout's; diligent = opengl: "
                         "x right, y up, z toward the camera; opencv: x right, y down, z forward)")
@@ -811,6 +827,7 @@ def build_parser() -> argparse.ArgumentParser:
     prior.add_argument("--moge-sizes", help="DIM,DEPTH,HEADS of a non-standard MoGe ViT (test files)")
     prior.add_argument("--prior-resolution", type=_positive_int, default=518,
                        help="square input of the prior, a multiple of 14 (default 518, what both were trained at)")
+    _shading_option(e)
     e.add_argument("--k", type=_k_list, default=[None], help="image counts, e.g. 1,4,16,all (default all)")
     e.add_argument("--table", choices=("markdown", "csv"), default="markdown", help="printed table format")
     e.add_argument("--json", help="write the summary as JSON")

@@ -345,21 +345,33 @@ def test_failed_object_leaves_nothing_half_written(tmp_path: Path, capsys: pytes
 # --------------------------------------------------------------------------------------------- shading refinement
 
 
-def test_predict_refine_shading_sharpens_the_shipped_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """The demo blob: the shading refinement (which takes no lights) brings the shipped model's error down."""
+def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The demo blob: the uncalibrated stage (which takes no lights) is the default; it brings the shipped model's
+    error down, writes the albedo it recovered, and result.json says what ran and why."""
     from geoprior.synthetic import render_blob, write_diligent
 
     folder = write_diligent(render_blob(size=48, num_lights=16, seed=1), tmp_path / "blobPNG")  # lights for Woodham
-    maes = {}
-    for flag in ([], ["--refine-shading"]):
-        out = tmp_path / f"out{len(flag)}"
+    maes, records = {}, {}
+    for label, flag in (("off", ["--shading", "off"]), ("auto", []), ("on", ["--refine-shading"])):
+        out = tmp_path / label
         status, _, stderr = run_cli(capsys, "predict", folder, "-o", out, *flag)
         assert status == 0, stderr
-        record = json.loads((out / "blobPNG" / "result.json").read_text())
-        assert record["settings"]["refine_shading"] is bool(flag)
-        maes[bool(flag)] = record["mae_deg"]
-    assert record["shading_refinement"]["applied"] and record["shading_refinement"]["depth_scale"] > 1.0
-    assert maes[True] < 8.0 < maes[False]  # measured 5.79 against 12.81
+        records[label] = record = json.loads((out / "blobPNG" / "result.json").read_text())
+        assert record["settings"]["shading"] == label and record["shading"]["mode"] == label
+        maes[label] = record["mae_deg"]
+        assert ("albedo.png" in record["outputs"]) is (label != "off")
+    assert records["off"]["shading"] == {"mode": "off", "applied": False, "reason": "shading off"}
+    auto = records["auto"]["shading"]
+    assert auto["applied"] and auto["reason"]
+    assert auto["statistics"]["integrability_gap"] >= auto["thresholds"]["integrability_gap"]
+    albedo = cv2.imread(str(tmp_path / "auto" / "blobPNG" / "albedo.png"), cv2.IMREAD_UNCHANGED)
+    assert albedo is not None and albedo.shape[:2] == (48, 48) and albedo[~read_mask_png(tmp_path / "auto")].max() == 0
+    assert maes["on"] == pytest.approx(maes["auto"])  # auto applied it: the same normals
+    assert maes["auto"] < 8.0 < maes["off"]  # measured 5.21 against 12.81
+
+
+def read_mask_png(out: Path) -> np.ndarray:
+    return cv2.imread(str(out / "blobPNG" / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
 
 
 def test_predict_refine_shading_needs_six_images(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -56,7 +56,7 @@ def test_setting_differences_compares_both_ways() -> None:
 
 
 @pytest.mark.parametrize(("first", "second", "key"), [
-    (["--refine-shading"], [], "refine_shading"),          # a setting removed (the case)
+    (["--refine-shading"], [], "shading"),                 # a flag removed (the case)
     ([], ["--format", "npy"], "formats"),                  # one added
     (["--seed", "0"], ["--seed", "1"], "seed"),            # one changed
 ])
@@ -74,7 +74,7 @@ def test_predict_rerun_with_other_settings_is_refused_naming_the_key(
     status, stdout, _ = run_cli(capsys, "predict", obj, "-o", out, *RANDOM, *second, "--overwrite")
     assert status == 0 and "kept" not in stdout
     record = json.loads((out / "sphere" / "result.json").read_text())
-    assert record["settings"]["refine_shading"] is ("--refine-shading" in second)
+    assert record["settings"]["shading"] == ("on" if "--refine-shading" in second else "auto")
 
 
 def test_predict_rerun_on_another_input_of_the_same_name_is_refused(tmp_path: Path, capsys, reads) -> None:

@@ -27,6 +27,7 @@ from geoprior.shading import UncalibratedResult, uncalibrated_ps
 
 __all__ = [
     "ObjectRecord",
+    "shading_mode",
     "ObjectResult",
     "evaluate_dataset",
     "evaluate_object",
@@ -139,7 +140,7 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
     "off" not at all; ``refine_shading=True`` means "on". ``result.refinement`` says what ran and why."""
     start = time.perf_counter()
     prediction = refinement = None
-    shading = _shading_mode(method, shading, refine_shading)
+    shading = shading_mode(method, shading, refine_shading)
     if method == "geounips":
         if predictor is None:
             raise ValueError("method 'geounips' needs a Predictor")
@@ -176,7 +177,7 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
                         refinement, shading if method == "geounips" else None)
 
 
-def _shading_mode(method: str, shading: str | None, refine_shading: bool) -> str:
+def shading_mode(method: str, shading: str | None, refine_shading: bool = False) -> str:
     """The stage's mode: ``refine_shading`` is "on"; None is "auto" for GeoUniPS ("off" for the others)."""
     if shading not in (None, "auto", "on", "off"):
         raise ValueError(f"unknown shading {shading!r}; expected 'auto', 'on' or 'off'")
@@ -220,7 +221,8 @@ def k_label(k: int | None) -> str:
 
 
 def evaluate_object(obj: PSObject, method: Method, *, predictor: Predictor | None = None, k: int | None = None,
-                    seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None) -> ObjectRecord:
+                    seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None,
+                    shading: ShadingChoice | None = None) -> ObjectRecord:
     """:func:`run_object` reduced to a record; a failure becomes ``record.error`` instead of raising."""
     record = ObjectRecord(obj.name, method, k, seed)
     if k is not None and k > obj.num_images:
@@ -228,7 +230,8 @@ def evaluate_object(obj: PSObject, method: Method, *, predictor: Predictor | Non
                         f"would hold a run on all {obj.num_images} (ask for 'all' instead)")
         return record
     try:
-        result = run_object(obj, method, predictor=predictor, k=k, seed=seed, protocol=protocol, prior=prior)
+        result = run_object(obj, method, predictor=predictor, k=k, seed=seed, protocol=protocol, prior=prior,
+                            shading=shading)
     except Exception as err:  # per-run isolation: the loop goes on, the record says why
         _logger.debug("%s failed", obj.name, exc_info=True)
         record.error = f"{type(err).__name__}: {err}"
@@ -241,7 +244,8 @@ def evaluate_object(obj: PSObject, method: Method, *, predictor: Predictor | Non
 
 def iter_dataset(root: str | Path | Sequence[Path], method: Method, *, predictor: Predictor | None = None,
                  ks: Iterable[int | None] = (None,), seeds: Iterable[int] = (0,),
-                 protocol: ProtocolChoice = "auto", prior: Any = None) -> Iterator[ObjectRecord]:
+                 protocol: ProtocolChoice = "auto", prior: Any = None,
+                 shading: ShadingChoice | None = None) -> Iterator[ObjectRecord]:
     """Yield one record per (object, K, seed), objects from :func:`find_objects` (or the given list).
     An object that cannot be read yields failed records for all its runs."""
     objects = find_objects(root) if isinstance(root, (str, Path)) else list(root)
@@ -258,7 +262,7 @@ def iter_dataset(root: str | Path | Sequence[Path], method: Method, *, predictor
         for k in ks:
             for seed in seeds:
                 yield evaluate_object(obj, method, predictor=predictor, k=k, seed=seed, protocol=protocol,
-                                      prior=prior)
+                                      prior=prior, shading=shading)
 
 
 def evaluate_dataset(root: str | Path | Sequence[Path], method: Method, **kwargs: Any) -> list[ObjectRecord]:

@@ -51,8 +51,9 @@ def add_surface_options(parser: argparse.ArgumentParser, *, method_flag: str = "
                        help="bini: bilateral (keeps discontinuities); poisson: masked least squares; fft: DCT "
                             "(fastest, exact on a full rectangle). Default bini")
     group.add_argument("--k", type=float, default=2.0, help="bilateral stiffness (default 2)")
-    group.add_argument("--scheme", choices=("geoprior", "paper"), default="geoprior",
-                       help="bilateral scheme: geoprior (default, see surface/bini.py) or paper (as published)")
+    group.add_argument("--scheme", choices=("geoprior", "paper", "sharp"), default="geoprior",
+                       help="bilateral scheme: geoprior (default: the paper's iterations, then edge normals on "
+                            "smooth edges), paper (as published), sharp (tuned on renders; loses on real normals)")
     group.add_argument("--max-iter", type=int, default=150, help="bilateral iteration cap (default 150)")
     group.add_argument("--tol", type=float, default=1e-4, help="bilateral stop: relative energy change (1e-4)")
     group.add_argument("--obj", action="store_true", help="also write mesh.obj")
