@@ -122,7 +122,9 @@ def evaluate_runs(tests: Sequence[str | Path], runs: Sequence[tuple[str, str | P
         by_test: dict[str, dict[str, float]] = {}
         pooled: dict[str, list[float]] = {}
         for test, scenes in objects.items():
-            records = [evaluate_object(obj, method, predictor=predictor, k=k, seed=seed)
+            # Table 4 compares networks: the uncalibrated stage stays off, whatever the pipeline's default
+            records = [evaluate_object(obj, method, predictor=predictor, k=k, seed=seed,
+                                       shading="off" if method == "geounips" else None)
                        for obj in scenes for k in run_ks]
             failed = [r for r in records if not r.ok]
             if failed:
