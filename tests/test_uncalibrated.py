@@ -9,7 +9,7 @@ from geoprior.eval.runner import run_object
 from geoprior.io.datasets import PSObject
 from geoprior.shading import MIN_IMAGES, MIN_PIXELS, THRESHOLDS, uncalibrated_ps
 from geoprior.shading.factor import factorise, intensity_matrix, unit
-from geoprior.shading.gbr import gbr_from_prior, integrable_frame
+from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.synthetic import render_blob
 
 
@@ -60,7 +60,7 @@ def test_a_noisy_flattened_prior_is_sharpened_without_lights():
     out = uncalibrated_ps(scene.images, scene.mask, prior)
     after = mean_angular_error(out.normals, scene.normals, scene.mask)
     assert out.applied and out.reason.startswith("applied") and after < 0.4 * before  # measured below
-    assert 1.1 < out.depth_scale < 1.6 and out.statistics["integrability_gap"] > THRESHOLDS["integrability_gap"]
+    assert 1.05 < out.depth_scale < 1.6 and out.statistics["integrability_gap"] > THRESHOLDS["integrability_gap"]
     cos = np.sum(unit(out.lights.astype(np.float64)) * scene.light_dirs, axis=1)
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))).mean() < 8.0  # lights in the camera frame, no lights given
     assert out.albedo is not None and out.albedo.shape == scene.images.shape[1:] and np.isfinite(out.albedo).all()
@@ -68,6 +68,25 @@ def test_a_noisy_flattened_prior_is_sharpened_without_lights():
     truth = _blob_albedo(scene)
     corr = np.corrcoef(out.albedo[scene.mask][:, 0], truth[scene.mask][:, 0])[0, 1]
     assert corr > 0.8
+
+
+def test_highlights_resolve_the_whole_gbr():
+    scene = render_blob(size=96, num_lights=16, seed=0)  # glossy: a highlight in every image
+    matrix = intensity_matrix(scene.images, scene.mask)
+    truth = scene.normals[scene.mask]
+    fit = factorise(matrix, truth)
+    to_truth = np.linalg.lstsq(fit.b, truth * np.linalg.norm(fit.b, axis=1, keepdims=True), rcond=None)[0]
+    b, lights = fit.b @ to_truth, np.linalg.solve(to_truth, fit.lights)  # the true frame
+    bent = gbr_matrix(0.2, -0.15, 0.7)  # a GBR away from the truth: shading alone cannot tell
+    b, lights = b @ np.linalg.inv(bent), bent @ lights
+
+    def error(m):
+        return np.degrees(np.arccos(np.clip(np.sum(unit(b @ m) * truth, axis=1), -1, 1))).mean()
+    found, highlight_error = highlight_gbr(matrix.intensity, b, lights, 12.0)
+    scale_only, _ = highlight_gbr(matrix.intensity, b, lights, 12.0, max_full_error_deg=0.0)
+    assert highlight_error < 3.0 and abs(found[2, 0] - 0.2) < 0.05 and abs(found[2, 1] + 0.15) < 0.05  # 2.1 deg
+    assert np.array_equal(scale_only, np.eye(3))  # the scale alone leaves them 12.6 deg off: nothing applied
+    assert error(found) < 0.4 * error(np.eye(3))  # 4.1 deg from 12.3 (the lobes bias lambda: 0.81 for 0.7)
 
 
 def _blob_albedo(scene):

@@ -18,10 +18,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy import optimize
 
 from geoprior.shading.factor import unit
 
-__all__ = ["GBR_DEPTH_SCALES", "Integrability", "apply_gbr", "gbr_from_prior", "gbr_matrix", "highlight_depth_scale",
+__all__ = ["GBR_DEPTH_SCALES", "Integrability", "apply_gbr", "gbr_from_prior", "gbr_matrix", "highlight_gbr",
            "integrable_frame"]
 
 #: Depth scales the highlights try (1.0 among them).
@@ -134,30 +135,54 @@ def gbr_from_prior(f: np.ndarray, prior: np.ndarray, *, iterations: int = 5) -> 
     return sign * gbr_matrix(*params)
 
 
-def highlight_depth_scale(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
-                          max_error_deg: float) -> tuple[float, float | None]:
-    """The depth scale s (normals (n1, n2, n3 / s), lights (l1, l2, s l3): the same images) that puts each
-    image's brightest residuals where the normal is its half vector; (1.0, None) without >= 3 images with a
-    highlight, (1.0, error) when the best s still leaves them more than ``max_error_deg`` off.
-    intensity [P, K], b [P, 3], lights [3, K]."""
+def _highlights(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                  np.ndarray]:
+    """Each image's brightest residuals over the fit: (rows [count, k], strengths [count, k], images [k]) for the
+    k images where they stand out of the shading (a highlight). intensity [P, K], b [P, 3], lights [3, K]."""
     residual = intensity - np.clip(b @ lights, 0, None)
     count = min(max(5, intensity.shape[0] // 1000), intensity.shape[0])
     top = np.argpartition(residual, -count, axis=0)[-count:]  # [count, K], in no order
     strength = np.take_along_axis(residual, top, axis=0)
     lit = np.take_along_axis(intensity, top, axis=0)
-    images = np.flatnonzero(strength.mean(0) > 0.25 * lit.mean(0))  # a real highlight stands out of the shading
+    images = np.flatnonzero(strength.mean(0) > 0.25 * lit.mean(0))
+    return top[:, images], strength[:, images], images
+
+
+def _highlight_error(b: np.ndarray, lights: np.ndarray, top: np.ndarray, strength: np.ndarray,
+                     gbr: np.ndarray) -> float:
+    """Mean angle (deg) between each highlight's strength-weighted normal and its half vector after the map
+    ``gbr`` [3, 3] (normals b @ gbr, lights gbr^-1 lights [3, k])."""
+    normals = unit(b[top] @ gbr)  # [count, k, 3]
+    halves = unit(unit(np.linalg.solve(gbr, lights).T) + np.array([0.0, 0.0, 1.0]))  # [k, 3]
+    peaks = unit(np.einsum("ck,cki->ki", strength, normals))
+    return float(np.degrees(np.arccos(np.clip(np.sum(peaks * halves, axis=1), -1.0, 1.0))).mean())
+
+
+def highlight_gbr(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray, max_error_deg: float,
+                  max_full_error_deg: float = 3.0) -> tuple[np.ndarray, float | None]:
+    """The GBR map [3, 3] that puts each image's brightest residuals where the normal is the half vector of its
+    light and the viewer. First the depth scale s alone (normals (n1, n2, n3 / s), lights (l1, l2, s l3), s in
+    :data:`GBR_DEPTH_SCALES`), then (mu, nu, s) together from there (Nelder-Mead, s in the same range; Drbohlav &
+    Chantler 2005: two or more highlights fix the whole GBR). The whole map is kept when the highlights agree with
+    it within ``max_full_error_deg`` (three free numbers fit loose highlights too well), else the scale when
+    within ``max_error_deg``. Returns (map, the highlights' mean error at it in degrees); the identity and None
+    without >= 3 images with a highlight, the identity and the error when neither agrees.
+    intensity [P, K], b [P, 3], lights [3, K]."""
+    top, strength, images = _highlights(intensity, b, lights)
     if len(images) < 3:
-        return 1.0, None
-    view = np.array([0.0, 0.0, 1.0])
-    candidates = b[top[:, images]]  # [count, k, 3]
-    errors = []
-    for s in GBR_DEPTH_SCALES:
-        normals = unit(candidates / np.array([1.0, 1.0, s]))
-        halves = unit(unit((lights * np.array([[1.0], [1.0], [s]])).T) + view)  # [K, 3]
-        peaks = unit(np.einsum("ck,cki->ki", strength[:, images], normals))  # [k, 3]
-        cos = np.clip(np.sum(peaks * halves[images], axis=1), -1.0, 1.0)
-        errors.append(float(np.degrees(np.arccos(cos)).mean()))
-    best = int(np.argmin(errors))
-    if errors[best] > max_error_deg:
-        return 1.0, errors[best]
-    return float(GBR_DEPTH_SCALES[best]), errors[best]
+        return np.eye(3), None
+    found, lit = (top, strength), lights[:, images]
+    low, high = np.log(GBR_DEPTH_SCALES[0]), np.log(GBR_DEPTH_SCALES[-1])
+
+    def gbr(mu: float, nu: float, log_scale: float) -> np.ndarray:
+        return gbr_matrix(mu, nu, float(np.exp(-np.clip(log_scale, low, high))))
+
+    errors = [_highlight_error(b, lit, *found, gbr(0.0, 0.0, np.log(s))) for s in GBR_DEPTH_SCALES]
+    scale_only = np.array([0.0, 0.0, np.log(GBR_DEPTH_SCALES[int(np.argmin(errors))])])
+    full = optimize.minimize(lambda x: _highlight_error(b, lit, *found, gbr(*x)), scale_only, method="Nelder-Mead",
+                             options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 300})
+    if full.fun <= max_full_error_deg and full.fun < min(errors):
+        return gbr(*full.x), float(full.fun)
+    if min(errors) > max_error_deg:
+        return np.eye(3), min(errors)
+    return gbr(*scale_only), min(errors)

@@ -15,7 +15,7 @@ import numpy as np
 
 from geoprior.shading.decide import Decision, decide, light_statistics
 from geoprior.shading.factor import factorise, intensity_matrix, unit
-from geoprior.shading.gbr import gbr_from_prior, highlight_depth_scale, integrable_frame
+from geoprior.shading.gbr import gbr_from_prior, highlight_gbr, integrable_frame
 
 __all__ = ["MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
 
@@ -146,11 +146,12 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     lights = np.linalg.solve(integrability.frame, fit.lights)
     gbr = gbr_from_prior(b[fitted], target[valid][fitted])
     b, lights = b @ gbr, np.linalg.solve(gbr, lights)
-    scale, highlight_error = 1.0, None
+    highlight, highlight_error = np.eye(3), None
     if depth_scale == "highlights":
-        scale, highlight_error = highlight_depth_scale(matrix.intensity[fitted][:, fit.images], b[fitted],
-                                                       lights[:, fit.images], max_highlight_error_deg)
-        b, lights = b / np.array([1.0, 1.0, scale]), lights * np.array([[1.0], [1.0], [scale]])
+        highlight, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                   lights[:, fit.images], max_highlight_error_deg)
+        b, lights, gbr = b @ highlight, np.linalg.solve(highlight, lights), gbr @ highlight
+    scale = float(1.0 / highlight[2, 2])
     normals = np.where(fitted[:, None], unit(b), target[valid])
     change = np.degrees(np.arccos(np.clip(np.sum(normals * target[valid], axis=1), -1.0, 1.0)))
     mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
