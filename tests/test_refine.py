@@ -1,5 +1,5 @@
-"""``refine_with_shading`` (``--refine-shading``): the uncalibrated stage applied regardless; the highlights'
-depth scale."""
+"""``refine_with_shading`` (``--refine-shading``): the uncalibrated stage applied regardless; the depth scale
+from the highlights or the diffuse maxima."""
 import numpy as np
 
 from geoprior.eval import mean_angular_error
@@ -38,13 +38,18 @@ def test_highlights_undo_a_flattened_prior():
     assert mean_angular_error(fixed.normals, scene.normals, scene.mask) < 0.5 * before
 
 
-def test_without_highlights_the_depth_scale_is_kept():
+def test_without_highlights_the_diffuse_maxima_set_the_depth_scale():
     scene = render_blob(size=64, num_lights=16, seed=3)
     prior = _noisy(scene.normals, scene.mask, 8.0, flatten=1.3)
     shading = np.clip(np.einsum("hwc,kc->khw", scene.normals, scene.light_dirs), 0, None)
     matte = (0.5 * shading * scene.mask).astype(np.float32)
     out = refine_with_shading(matte, scene.mask, prior)
-    assert out.depth_scale == 1.0 and out.highlight_error_deg is None  # no highlight found
+    kept = refine_with_shading(matte, scene.mask, prior, depth_scale="prior")
+    assert out.highlight_error_deg is None and out.statistics["depth_scale_from"] == "diffuse maxima"
+    assert 1.1 < out.depth_scale < 1.4  # towards the true 1.3: 1.20 measured
+    assert mean_angular_error(out.normals, scene.normals, scene.mask) < 0.3 * mean_angular_error(
+        kept.normals, scene.normals, scene.mask)  # 0.42 deg against 4.83 deg
+    assert kept.depth_scale == 1.0 and kept.statistics["depth_scale_from"] == "prior"
 
 
 def test_too_few_images_return_the_prior():

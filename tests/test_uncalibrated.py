@@ -10,6 +10,7 @@ from geoprior.io.datasets import PSObject
 from geoprior.shading import MIN_IMAGES, MIN_PIXELS, THRESHOLDS, uncalibrated_ps
 from geoprior.shading.factor import factorise, intensity_matrix, unit
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
+from geoprior.shading.ldr import ldr_depth_scale
 from geoprior.synthetic import render_blob
 
 
@@ -82,11 +83,21 @@ def test_highlights_resolve_the_whole_gbr():
 
     def error(m):
         return np.degrees(np.arccos(np.clip(np.sum(unit(b @ m) * truth, axis=1), -1, 1))).mean()
-    found, highlight_error = highlight_gbr(matrix.intensity, b, lights, 12.0)
-    scale_only, _ = highlight_gbr(matrix.intensity, b, lights, 12.0, max_full_error_deg=0.0)
+    found, highlight_error = highlight_gbr(matrix.intensity, b, lights, 3.0)
     assert highlight_error < 3.0 and abs(found[2, 0] - 0.2) < 0.05 and abs(found[2, 1] + 0.15) < 0.05  # 2.1 deg
-    assert np.array_equal(scale_only, np.eye(3))  # the scale alone leaves them 12.6 deg off: nothing applied
     assert error(found) < 0.4 * error(np.eye(3))  # 4.1 deg from 12.3 (the lobes bias lambda: 0.81 for 0.7)
+    strict, strict_error = highlight_gbr(matrix.intensity, b, lights, 1.0)  # they do not agree that well
+    assert np.array_equal(strict, np.eye(3)) and strict_error == pytest.approx(highlight_error)
+
+
+def test_diffuse_maxima_give_the_depth_scale():
+    scene = render_blob(size=64, num_lights=16, seed=3)
+    normals = scene.normals[scene.mask]
+    for flatten in (0.6, 1.0, 1.5):  # the same images: normals (n1, n2, f n3), lights (l1, l2, l3 / f)
+        b, lights = normals * np.array([1.0, 1.0, flatten]), (scene.light_dirs / np.array([1.0, 1.0, flatten])).T
+        assert ldr_depth_scale(b, lights) == pytest.approx(flatten, rel=0.02)  # measured within 0.5%
+    assert ldr_depth_scale(normals, -np.abs(scene.light_dirs.T)) is None  # every light below the horizon
+    assert ldr_depth_scale(normals * np.array([1.0, 1.0, 9.0]), scene.light_dirs.T) == 3.0  # clipped to the range
 
 
 def _blob_albedo(scene):

@@ -8,8 +8,9 @@ is one linear equation per pixel in c1 = a3 x a1 and c2 = a3 x a2 (Yuille & Snow
 (e x e_y) . c1 - (e x e_x) . c2 = 0. Its null vector gives A up to the generalised bas-relief map
 b -> (b1 + mu b3, b2 + nu b3, lambda b3) (Belhumeur, Kriegman & Yuille 1999), which shading cannot resolve.
 The prior resolves (mu, nu, lambda) in closed form (least squares of the cross product unit(b) x prior = 0) and
-then robustly; a regressing network flattens, so where the object has highlights their positions set the depth
-scale (a highlight of light l lies where the normal is halfway between l and the viewer).
+then robustly; a regressing network flattens, so where the object has consistent highlights their positions
+set the whole map again (a highlight of light l lies where the normal is halfway between l and the viewer);
+without them the diffuse maxima set the depth scale (:mod:`geoprior.shading.ldr`).
 """
 
 from __future__ import annotations
@@ -158,16 +159,15 @@ def _highlight_error(b: np.ndarray, lights: np.ndarray, top: np.ndarray, strengt
     return float(np.degrees(np.arccos(np.clip(np.sum(peaks * halves, axis=1), -1.0, 1.0))).mean())
 
 
-def highlight_gbr(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray, max_error_deg: float,
-                  max_full_error_deg: float = 3.0) -> tuple[np.ndarray, float | None]:
+def highlight_gbr(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
+                  max_error_deg: float) -> tuple[np.ndarray, float | None]:
     """The GBR map [3, 3] that puts each image's brightest residuals where the normal is the half vector of its
-    light and the viewer. First the depth scale s alone (normals (n1, n2, n3 / s), lights (l1, l2, s l3), s in
-    :data:`GBR_DEPTH_SCALES`), then (mu, nu, s) together from there (Nelder-Mead, s in the same range; Drbohlav &
-    Chantler 2005: two or more highlights fix the whole GBR). The whole map is kept when the highlights agree with
-    it within ``max_full_error_deg`` (three free numbers fit loose highlights too well), else the scale when
-    within ``max_error_deg``. Returns (map, the highlights' mean error at it in degrees); the identity and None
-    without >= 3 images with a highlight, the identity and the error when neither agrees.
-    intensity [P, K], b [P, 3], lights [3, K]."""
+    light and the viewer (Drbohlav & Chantler 2005: two or more highlights fix the whole GBR): the depth scale
+    alone first (normals (n1, n2, n3 / s), lights (l1, l2, s l3), s in :data:`GBR_DEPTH_SCALES`), then
+    (mu, nu, s) together from there (Nelder-Mead, s in the same range). Returns (map, the highlights' mean error
+    at it in degrees); the identity and None without >= 3 images with a highlight, the identity and the error
+    when the map leaves them more than ``max_error_deg`` off (three free numbers fit loose highlights too, so
+    the bound is tight). intensity [P, K], b [P, 3], lights [3, K]."""
     top, strength, images = _highlights(intensity, b, lights)
     if len(images) < 3:
         return np.eye(3), None
@@ -178,11 +178,9 @@ def highlight_gbr(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray, max_
         return gbr_matrix(mu, nu, float(np.exp(-np.clip(log_scale, low, high))))
 
     errors = [_highlight_error(b, lit, *found, gbr(0.0, 0.0, np.log(s))) for s in GBR_DEPTH_SCALES]
-    scale_only = np.array([0.0, 0.0, np.log(GBR_DEPTH_SCALES[int(np.argmin(errors))])])
-    full = optimize.minimize(lambda x: _highlight_error(b, lit, *found, gbr(*x)), scale_only, method="Nelder-Mead",
+    start = np.array([0.0, 0.0, np.log(GBR_DEPTH_SCALES[int(np.argmin(errors))])])
+    full = optimize.minimize(lambda x: _highlight_error(b, lit, *found, gbr(*x)), start, method="Nelder-Mead",
                              options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 300})
-    if full.fun <= max_full_error_deg and full.fun < min(errors):
-        return gbr(*full.x), float(full.fun)
-    if min(errors) > max_error_deg:
-        return np.eye(3), min(errors)
-    return gbr(*scale_only), min(errors)
+    if full.fun > max_error_deg:
+        return np.eye(3), float(full.fun)
+    return gbr(*full.x), float(full.fun)

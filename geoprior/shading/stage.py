@@ -15,7 +15,8 @@ import numpy as np
 
 from geoprior.shading.decide import Decision, decide, light_statistics
 from geoprior.shading.factor import factorise, intensity_matrix, unit
-from geoprior.shading.gbr import gbr_from_prior, highlight_gbr, integrable_frame
+from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
+from geoprior.shading.ldr import ldr_depth_scale
 
 __all__ = ["MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
 
@@ -92,7 +93,7 @@ def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights:
 
 def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
                     mode: Literal["auto", "on"] = "auto", depth_scale: Literal["prior", "highlights"] = "highlights",
-                    max_highlight_error_deg: float = 12.0, dark: float = 0.02) -> UncalibratedResult:
+                    max_highlight_error_deg: float = 3.0, dark: float = 0.02) -> UncalibratedResult:
     """Uncalibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
 
@@ -146,16 +147,21 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     lights = np.linalg.solve(integrability.frame, fit.lights)
     gbr = gbr_from_prior(b[fitted], target[valid][fitted])
     b, lights = b @ gbr, np.linalg.solve(gbr, lights)
-    highlight, highlight_error = np.eye(3), None
+    resolve, highlight_error, source = np.eye(3), None, "prior"
     if depth_scale == "highlights":
-        highlight, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
-                                                   lights[:, fit.images], max_highlight_error_deg)
-        b, lights, gbr = b @ highlight, np.linalg.solve(highlight, lights), gbr @ highlight
-    scale = float(1.0 / highlight[2, 2])
+        resolve, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                 lights[:, fit.images], max_highlight_error_deg)
+        source = "highlights" if highlight_error is not None and highlight_error <= max_highlight_error_deg else ""
+        diffuse = None if source else ldr_depth_scale(b[fitted], lights[:, fit.images])
+        if diffuse is not None:
+            resolve, source = gbr_matrix(0.0, 0.0, 1.0 / diffuse), "diffuse maxima"
+        b, lights, gbr = b @ resolve, np.linalg.solve(resolve, lights), gbr @ resolve
+    scale = float(1.0 / resolve[2, 2])
     normals = np.where(fitted[:, None], unit(b), target[valid])
     change = np.degrees(np.arccos(np.clip(np.sum(normals * target[valid], axis=1), -1.0, 1.0)))
     mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
-    stats.update(gbr=[mu, nu, lam], depth_scale=scale, highlight_error_deg=highlight_error,
+    stats.update(gbr=[mu, nu, lam], depth_scale=scale, depth_scale_from=source or "prior",
+                 highlight_error_deg=highlight_error,
                  change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]))
     decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
     if not decision.apply:
