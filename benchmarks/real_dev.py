@@ -3,10 +3,13 @@
 Rows per object and K: the network alone (``shading="off"``), the default pipeline (network + the uncalibrated
 stage, ``shading="auto"``; the stage needs 6 images, so below that it is the network), and calibrated least
 squares (Woodham, given DiLiGenT's light directions and intensities, which the pipeline never reads). Images are
-drawn as ``geoprior predict --max-images K --seed 0`` draws them; MAE over ``mask.png`` against ``Normal_gt.png``.
-Also one timing row: the demo blob at 512², K = 16, network + stage (the issue's bound is 40 s).
+drawn as ``geoprior predict --max-images K --seed S`` draws them (one table per seed); MAE over ``mask.png``
+against ``Normal_gt.png``. Also one timing row: the demo blob at 512², K = 16, network + stage (the issue's bound
+is 40 s). With ``--renders DIR ...`` (folders of ``geoprior render`` scenes), one row per folder instead: the
+network, the default (auto), the stage forced on, and the worst scene of auto against the network (K = 16).
 
-    python benchmarks/real_dev.py [--data ../shared/real_dev/diligent_crop] [--ks 1,4,16] [--threads 2]
+    python benchmarks/real_dev.py [--data ../shared/real_dev/diligent_crop] [--ks 1,4,16] [--seeds 0] [--threads 2]
+    python benchmarks/real_dev.py --renders DIR [DIR ...]
 
 Not a test: pytest never collects this folder.
 """
@@ -20,6 +23,8 @@ import numpy as np
 import torch
 
 from geoprior.cli import load_model
+from geoprior.eval import mean_angular_error
+from geoprior.eval.metrics import gt_valid_mask
 from geoprior.eval.runner import run_object
 from geoprior.io.datasets import read_object
 from geoprior.predict import Predictor
@@ -38,39 +43,72 @@ def _blob_timing(predictor: Predictor, folder: Path) -> tuple[float, float, floa
     return network, total, float(result.mae), bool(result.refinement and result.refinement.applied)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", type=Path,
-                        default=Path(__file__).resolve().parents[1] / "../shared/real_dev/diligent_crop")
-    parser.add_argument("--ks", default="1,4,16")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--no-timing", action="store_true", help="skip the 512² blob timing row")
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    model, _ = load_model(None)
-    predictor = Predictor(model)
-    ks = [int(k) for k in args.ks.split(",")]
+def _table(predictor: Predictor, data: Path, ks: list[int], seed: int) -> None:
+    """Print the table of one image draw (``seed``): network, network + stage (auto), calibrated least squares."""
+    print(f"\nseed {seed}\n")
     print("| object | K | network (°) | network + stage, auto (°) | stage applied | calibrated LS (°) |")
     print("|---|---:|---:|---:|---|---:|")
     sums: dict[int, np.ndarray] = {k: np.zeros(3) for k in ks}
     for name in OBJECTS:
-        obj = read_object(args.data / name)
+        obj = read_object(data / name)
         for k in ks:
-            net = run_object(obj, "geounips", predictor=predictor, k=k, seed=0, shading="off")
+            net = run_object(obj, "geounips", predictor=predictor, k=k, seed=seed, shading="off")
             start = time.perf_counter()
-            auto = run_object(obj, "geounips", predictor=predictor, k=k, seed=0, shading="auto")
-            ls = run_object(obj, "woodham", k=k, seed=0).mae if k >= 3 else float("nan")
+            auto = run_object(obj, "geounips", predictor=predictor, k=k, seed=seed, shading="auto")
+            ls = run_object(obj, "woodham", k=k, seed=seed).mae if k >= 3 else float("nan")
             refinement = auto.refinement
             applied = "yes" if refinement is not None and refinement.applied else "no"
             print(f"| {name} | {k} | {net.mae:.2f} | {auto.mae:.2f} | {applied} | "
                   f"{'n/a' if np.isnan(ls) else f'{ls:.2f}'} |", flush=True)
             if refinement is not None:
-                print(f"<!-- {name} K={k}: {refinement.reason}; {time.perf_counter() - start:.1f} s -->", flush=True)
+                scale = refinement.statistics.get("depth_scale_from", "-")
+                print(f"<!-- {name} K={k}: {refinement.reason}; depth scale {refinement.depth_scale:.2f} from {scale}; "
+                      f"{time.perf_counter() - start:.1f} s -->", flush=True)
             sums[k] += [net.mae, auto.mae, ls]
     for k in ks:
         mean = sums[k] / len(OBJECTS)
         ls = "n/a" if np.isnan(mean[2]) else f"{mean[2]:.2f}"
         print(f"| **mean** | {k} | {mean[0]:.2f} | {mean[1]:.2f} | | {ls} |")
+
+
+def _render_rows(predictor: Predictor, folders: list[Path]) -> None:
+    """One row per folder of rendered scenes (K = 16, seed 0; MAE over the mask where the GT is valid): network,
+    auto, "on", worst scene auto - network."""
+    print("| scenes | count | network (°) | default (auto) (°) | applied | `\"on\"` (°) | worst scene, auto − network |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for folder in folders:
+        rows = []
+        for scene in sorted(folder.glob("scene_*.data")):
+            obj = read_object(scene)
+            scored = obj.mask & gt_valid_mask(obj.normal_gt)  # the object, where the GT is valid
+            off, auto, on = (run_object(obj, "geounips", predictor=predictor, k=16, seed=0, shading=mode)
+                             for mode in ("off", "auto", "on"))
+            rows.append(tuple(mean_angular_error(r.normals, obj.normal_gt, scored) for r in (off, auto, on))
+                        + (bool(auto.refinement and auto.refinement.applied),))
+        r = np.array(rows, dtype=np.float64)
+        print(f"| {folder.name} | {len(r)} | {r[:, 0].mean():.2f} | {r[:, 1].mean():.2f} | {int(r[:, 3].sum())} | "
+              f"{r[:, 2].mean():.2f} | {np.max(r[:, 1] - r[:, 0]):+.2f} |", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path,
+                        default=Path(__file__).resolve().parents[1] / "../shared/real_dev/diligent_crop")
+    parser.add_argument("--ks", default="1,4,16")
+    parser.add_argument("--seeds", default="0", help="image draws, comma-separated: one table each")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--no-timing", action="store_true", help="skip the 512² blob timing row")
+    parser.add_argument("--renders", type=Path, nargs="+", help="folders of rendered scenes: their rows only")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    model, _ = load_model(None)
+    predictor = Predictor(model)
+    if args.renders:
+        _render_rows(predictor, args.renders)
+        return
+    ks = [int(k) for k in args.ks.split(",")]
+    for seed in (int(s) for s in args.seeds.split(",")):
+        _table(predictor, args.data, ks, seed)
     if not args.no_timing:
         import tempfile
         with tempfile.TemporaryDirectory() as tmp:

@@ -1,9 +1,10 @@
 """The uncalibrated photometric-stereo stage: a network's normals sharpened by the images' shading, no lights.
 
 Steps (each in its own module): the robust rank-3 factorisation of the images (:mod:`.factor`), integrability
-to the GBR family and the prior and highlights to one member (:mod:`.gbr`), the decision whether the images
-support the result (:mod:`.decide`). Normals are in the DiLiGenT frame (x right, y up, z toward the camera),
-orthographic viewer at +z.
+to the GBR family and the prior and highlights to one member (:mod:`.gbr`; without consistent highlights the
+diffuse maxima set the depth scale, :mod:`.ldr`), the decision whether the images support the result
+(:mod:`.decide`). Normals are in the DiLiGenT frame (x right, y up, z toward the camera), orthographic viewer
+at +z.
 """
 
 from __future__ import annotations
@@ -34,8 +35,8 @@ class UncalibratedResult:
     intensity, one common factor; NaN for images left out or when nothing was fitted); fitted [H, W] bool pixels
     fitted from the images (>= 3 inlier values); applied: the normals are the stage's; reason: why (or why
     not); statistics: the figures the decision read (see :func:`geoprior.shading.decide.decide`) and the fit's
-    (inlier_fraction, depth_scale, gbr (mu, nu, lambda), highlight_error_deg, change_deg from the prior,
-    images_used)."""
+    (inlier_fraction, depth_scale and depth_scale_from, gbr (mu, nu, lambda), highlight_error_deg, change_deg
+    from the prior, images_used)."""
 
     normals: np.ndarray
     mask: np.ndarray
@@ -101,7 +102,9 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     finds the images explained by distant lights. Input the stage cannot use (fewer than :data:`MIN_IMAGES`
     images, too few lit unsaturated values, fewer than :data:`MIN_PIXELS` pixels) returns the prior with the
     reason; ValueError only for inconsistent shapes or an unknown mode. dark: values below this share of their
-    image's 99th percentile count as shadow.
+    image's 99th percentile count as shadow. depth_scale "highlights": the highlights set the whole GBR map when
+    they agree with it within ``max_highlight_error_deg``, else the diffuse maxima set the depth scale; "prior":
+    the prior's GBR is kept.
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
     prior = np.asarray(prior, dtype=np.float64)
