@@ -1,9 +1,10 @@
 """The uncalibrated photometric-stereo stage: a network's normals sharpened by the images' shading, no lights.
 
 Steps (each in its own module): the robust rank-3 factorisation of the images (:mod:`.factor`), integrability
-to the GBR family and the prior and highlights to one member (:mod:`.gbr`), the decision whether the images
-support the result (:mod:`.decide`). Normals are in the DiLiGenT frame (x right, y up, z toward the camera),
-orthographic viewer at +z.
+to the GBR family and the prior and highlights to one member (:mod:`.gbr`; without consistent highlights the
+diffuse maxima set the depth scale, :mod:`.ldr`), the decision whether the images support the result
+(:mod:`.decide`). Normals are in the DiLiGenT frame (x right, y up, z toward the camera), orthographic viewer
+at +z.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import numpy as np
 
 from geoprior.shading.decide import Decision, decide, light_statistics
 from geoprior.shading.factor import factorise, intensity_matrix, unit
-from geoprior.shading.gbr import gbr_from_prior, highlight_depth_scale, integrable_frame
+from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
+from geoprior.shading.ldr import ldr_depth_scale
 
 __all__ = ["MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
 
@@ -33,8 +35,8 @@ class UncalibratedResult:
     intensity, one common factor; NaN for images left out or when nothing was fitted); fitted [H, W] bool pixels
     fitted from the images (>= 3 inlier values); applied: the normals are the stage's; reason: why (or why
     not); statistics: the figures the decision read (see :func:`geoprior.shading.decide.decide`) and the fit's
-    (inlier_fraction, depth_scale, gbr (mu, nu, lambda), highlight_error_deg, change_deg from the prior,
-    images_used)."""
+    (inlier_fraction, depth_scale and depth_scale_from, gbr (mu, nu, lambda), highlight_error_deg, change_deg
+    from the prior, images_used)."""
 
     normals: np.ndarray
     mask: np.ndarray
@@ -92,7 +94,7 @@ def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights:
 
 def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
                     mode: Literal["auto", "on"] = "auto", depth_scale: Literal["prior", "highlights"] = "highlights",
-                    max_highlight_error_deg: float = 12.0, dark: float = 0.02) -> UncalibratedResult:
+                    max_highlight_error_deg: float = 3.0, dark: float = 0.02) -> UncalibratedResult:
     """Uncalibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
 
@@ -100,7 +102,9 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     finds the images explained by distant lights. Input the stage cannot use (fewer than :data:`MIN_IMAGES`
     images, too few lit unsaturated values, fewer than :data:`MIN_PIXELS` pixels) returns the prior with the
     reason; ValueError only for inconsistent shapes or an unknown mode. dark: values below this share of their
-    image's 99th percentile count as shadow.
+    image's 99th percentile count as shadow. depth_scale "highlights": the highlights set the whole GBR map when
+    they agree with it within ``max_highlight_error_deg``, else the diffuse maxima set the depth scale; "prior":
+    the prior's GBR is kept.
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
     prior = np.asarray(prior, dtype=np.float64)
@@ -146,15 +150,21 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     lights = np.linalg.solve(integrability.frame, fit.lights)
     gbr = gbr_from_prior(b[fitted], target[valid][fitted])
     b, lights = b @ gbr, np.linalg.solve(gbr, lights)
-    scale, highlight_error = 1.0, None
+    resolve, highlight_error, source = np.eye(3), None, "prior"
     if depth_scale == "highlights":
-        scale, highlight_error = highlight_depth_scale(matrix.intensity[fitted][:, fit.images], b[fitted],
-                                                       lights[:, fit.images], max_highlight_error_deg)
-        b, lights = b / np.array([1.0, 1.0, scale]), lights * np.array([[1.0], [1.0], [scale]])
+        resolve, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                 lights[:, fit.images], max_highlight_error_deg)
+        source = "highlights" if highlight_error is not None and highlight_error <= max_highlight_error_deg else ""
+        diffuse = None if source else ldr_depth_scale(b[fitted], lights[:, fit.images])
+        if diffuse is not None:
+            resolve, source = gbr_matrix(0.0, 0.0, 1.0 / diffuse), "diffuse maxima"
+        b, lights, gbr = b @ resolve, np.linalg.solve(resolve, lights), gbr @ resolve
+    scale = float(1.0 / resolve[2, 2])
     normals = np.where(fitted[:, None], unit(b), target[valid])
     change = np.degrees(np.arccos(np.clip(np.sum(normals * target[valid], axis=1), -1.0, 1.0)))
     mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
-    stats.update(gbr=[mu, nu, lam], depth_scale=scale, highlight_error_deg=highlight_error,
+    stats.update(gbr=[mu, nu, lam], depth_scale=scale, depth_scale_from=source or "prior",
+                 highlight_error_deg=highlight_error,
                  change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]))
     decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
     if not decision.apply:
