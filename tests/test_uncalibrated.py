@@ -221,3 +221,24 @@ def test_run_object_shading_modes():
         run_object(obj, "geounips", predictor=net, shading="off", refine_shading=True)
     with pytest.raises(ValueError, match="unknown shading"):
         run_object(obj, "geounips", predictor=net, shading="maybe")
+
+
+def test_lambertian_residual_and_its_bound_in_the_auto_rule():
+    """The share of the images the clamped fit leaves unexplained: 0 for one distant light per image, 0.5 when
+    every value is twice the model's; past the bound, auto keeps the network and says why."""
+    from geoprior.shading.decide import decide, lambertian_residual
+
+    rng = np.random.default_rng(5)
+    b, lights = rng.standard_normal((200, 3)), rng.standard_normal((3, 12))
+    model = np.clip(b @ lights, 0, None)
+    assert lambertian_residual(model, b, lights) == pytest.approx(0.0, abs=1e-12)
+    assert lambertian_residual(2 * model, b, lights) == pytest.approx(0.5)
+    unreadable = 2 * model
+    unreadable[model > 0] = np.nan  # only the shadows left, where the model is right
+    assert lambertian_residual(unreadable, b, lights) == pytest.approx(0.0, abs=1e-12)
+    passing = {"integrability_gap": 50.0, "light_intensity_spread": 0.4, "light_spread_deg": 30.0,
+               "lights_below_fraction": 0.0}
+    bound = THRESHOLDS["lambertian_residual"]
+    assert decide({**passing, "lambertian_residual": bound - 0.01}).apply
+    rejected = decide({**passing, "lambertian_residual": bound + 0.01})
+    assert not rejected.apply and "unexplained" in rejected.reason

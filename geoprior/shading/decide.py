@@ -14,12 +14,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["THRESHOLDS", "Decision", "decide", "light_statistics"]
+__all__ = ["THRESHOLDS", "Decision", "decide", "lambertian_residual", "light_statistics"]
 
 #: Bounds of the auto decision: integrability_gap at least, light_intensity_spread at most, light_spread_deg at
-#: least, lights_below_fraction at most.
+#: least, lights_below_fraction at most, lambertian_residual at most.
 THRESHOLDS = {"integrability_gap": 4.5, "light_intensity_spread": 0.6, "light_spread_deg": 8.0,
-              "lights_below_fraction": 0.2}
+              "lights_below_fraction": 0.2, "lambertian_residual": 0.2}
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,17 @@ def light_statistics(lights: np.ndarray) -> dict[str, float]:
             "light_intensity_spread": float(norms.std() / max(norms.mean(), 1e-12))}
 
 
+def lambertian_residual(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray) -> float:
+    """How much of the images the resolved fit leaves unexplained: the relative L1 error of the clamped model
+    max(0, b . l) over every readable value, shadows and highlights included. intensity [P, K] (NaN unreadable),
+    b [P, 3] pseudo-normals, lights [3, K]. One distant light per image leaves little (attached shadows are
+    where the model puts them); room, environment or mixed lighting leaves much."""
+    predicted = np.clip(b @ lights, 0.0, None)
+    readable = np.isfinite(intensity)
+    total = float(np.abs(intensity[readable]).sum())
+    return float(np.abs(intensity - predicted)[readable].sum() / max(total, 1e-12))
+
+
 def decide(stats: dict[str, Any]) -> Decision:
     """The auto rule on the fit's ``stats`` (the keys of :data:`THRESHOLDS`); the first failed bound decides."""
     t = THRESHOLDS
@@ -60,5 +71,10 @@ def decide(stats: dict[str, Any]) -> Decision:
     if stats["lights_below_fraction"] > t["lights_below_fraction"]:
         return Decision(False, f"kept the network: {stats['lights_below_fraction']:.2f} of the fitted lights "
                                f"point away from the camera (> {t['lights_below_fraction']})")
+    residual = stats.get("lambertian_residual")
+    if residual is not None and residual > t["lambertian_residual"]:
+        return Decision(False, f"kept the network: the clamped Lambertian fit leaves {residual:.3f} of the images "
+                               f"unexplained (> {t['lambertian_residual']}; not one distant light per image)")
     return Decision(True, f"applied: integrability gap {gap:.2f} >= {t['integrability_gap']}, light strengths "
-                          f"spread {strength:.2f} <= {t['light_intensity_spread']}")
+                          f"spread {strength:.2f} <= {t['light_intensity_spread']}, unexplained "
+                          f"{residual if residual is not None else float('nan'):.3f} <= {t['lambertian_residual']}")

@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from geoprior.shading.decide import Decision, decide, light_statistics
+from geoprior.shading.decide import Decision, decide, lambertian_residual, light_statistics
 from geoprior.shading.factor import factorise, intensity_matrix, unit
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.shading.ldr import ldr_depth_scale
@@ -165,7 +165,9 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
     stats.update(gbr=[mu, nu, lam], depth_scale=scale, depth_scale_from=source or "prior",
                  highlight_error_deg=highlight_error,
-                 change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]))
+                 change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]),
+                 lambertian_residual=lambertian_residual(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                         lights[:, fit.images]))
     decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
     if not decision.apply:
         return keep(decision.reason, stats, fitted_map)
