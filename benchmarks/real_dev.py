@@ -74,7 +74,8 @@ def _table(predictor: Predictor, data: Path, ks: list[int], seed: int) -> None:
 def _render_rows(predictor: Predictor, folders: list[Path]) -> None:
     """One row per folder of rendered scenes (K = 16, seed 0; MAE over the mask where the GT is valid): network,
     auto, "on", worst scene auto - network."""
-    print("| scenes | count | network (°) | default (auto) (°) | applied | `\"on\"` (°) | worst scene, auto − network |")
+    print("| scenes | count | network (°) | default (auto) (°) | applied | `\"on\"` (°) "
+          "| worst scene, auto − network |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for folder in folders:
         rows = []

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from geoprior.checkpoint import CheckpointError, read_state_dict, save_safetensors
+from geoprior.errors import UsageError
 from geoprior.distributed import Process, gather_all, setup_process, shard, teardown
 from geoprior.eval.metrics import format_error_table
 from geoprior.hub import KNOWN_WEIGHTS, cached_path, resolve_weights
@@ -64,8 +65,8 @@ _PREVIEW_SIDE = 256
 _GATHER_TIMEOUT = timedelta(days=7)
 
 
-class CLIError(Exception):
-    """A user error: printed without a traceback, exit status 1."""
+#: A user error: printed without a traceback, exit status 1 (the library's :class:`~geoprior.errors.UsageError`).
+CLIError = UsageError
 
 
 # ----------------------------------------------------------------------------------------------- argument types

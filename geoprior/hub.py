@@ -245,7 +245,8 @@ def resolve_weights(name_or_path: str | os.PathLike, *, filename: str | None = N
     a known name (``geounips``, ``vggt-1b``, ``lino-unips``, ... see :data:`KNOWN_WEIGHTS`); a Hub repo id
     ``org/name[@revision]``, or a file in one as ``hf://org/name[@revision]/file`` or ``org/name@revision/file``
     (``filename`` / ``revision`` may be given as arguments instead; a known repo's file is the default). A name
-    ending in a weights suffix is otherwise a local path: when it does not exist, it is a missing file. ``sha256`` (or the digest recorded for a known file) is verified, else
+    ending in a weights suffix is otherwise a local path: when it does not exist, it is a missing file.
+    ``sha256`` (or the digest recorded for a known file) is verified, else
     :class:`ChecksumMismatchError`. Anything that cannot be found raises :class:`WeightsNotFoundError`
     (a ``FileNotFoundError``) naming what was looked for.
     """

@@ -27,7 +27,8 @@ import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["atomic_write", "atomic_write_text", "commit_folder", "file_mode", "folder_mode", "staging_folder"]
+__all__ = ["atomic_write", "atomic_write_text", "commit_folder", "file_mode", "folder_mode", "publish_file",
+           "staging_folder"]
 
 _logger = logging.getLogger(__name__)
 
@@ -69,7 +70,7 @@ def _fsync_path(path: Path) -> None:
         os.close(fd)
 
 
-def _publish_file(tmp: Path, path: Path, overwrite: bool) -> None:
+def publish_file(tmp: Path, path: Path, overwrite: bool) -> None:
     """Give the finished ``tmp`` the name ``path``: os.replace, or os.link (atomic no-overwrite) then unlink."""
     if overwrite:
         os.replace(tmp, path)
@@ -98,7 +99,7 @@ def atomic_write(path: PathLike, write: Callable[[Path], None], *, overwrite: bo
     folder) or whatever ``write`` raises; in every case nothing is left under either name.
     """
     path = Path(path)
-    if not overwrite and path.exists():  # early, friendly refusal; the atomic check is in _publish_file
+    if not overwrite and path.exists():  # early, friendly refusal; the atomic check is in publish_file
         raise FileExistsError(f"{path}: exists; pass overwrite=True (--overwrite) to replace it")
     if not path.parent.is_dir():
         raise FileNotFoundError(f"{path.parent}: output folder does not exist")
@@ -109,7 +110,7 @@ def atomic_write(path: PathLike, write: Callable[[Path], None], *, overwrite: bo
         write(tmp)
         os.chmod(tmp, file_mode())
         _fsync_path(tmp)
-        _publish_file(tmp, path, overwrite)
+        publish_file(tmp, path, overwrite)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from geoprior.errors import UsageError
 from geoprior.frames import FRAMES
-from geoprior.io.atomic import _publish_file, atomic_write_text
+from geoprior.io.atomic import publish_file, atomic_write_text
 from geoprior.io.images import read_image, read_mask, read_normals
 from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
 from geoprior.surface.integrate import METHODS, Surface, integrate
@@ -130,18 +131,16 @@ def write_surface_outputs(folder: Path, surface: Surface, colors: np.ndarray | N
 def _check_output(out: Path, inputs: list[Path], names: list[str], overwrite: bool) -> None:
     """Refuse, before anything runs or is written, an output folder that is a file, contains an input, or holds
     files of ours (without --overwrite)."""
-    from geoprior.cli import CLIError
-
     if out.exists() and not out.is_dir():
-        raise CLIError(f"{out}: output path exists and is not a folder")
+        raise UsageError(f"{out}: output path exists and is not a folder")
     where = out.resolve()
     for path in inputs:
         if path.resolve().is_relative_to(where):
-            raise CLIError(f"{out}: the output folder contains the input {path}; write the surface to another folder "
+            raise UsageError(f"{out}: the output folder contains the input {path}; write the surface to another folder "
                            "(-o), so that no input is replaced")
     existing = [name for name in names if (out / name).exists()]
     if existing and not overwrite:
-        raise CLIError(f"{out}: holds {', '.join(existing)} already; pass --overwrite to replace these files "
+        raise UsageError(f"{out}: holds {', '.join(existing)} already; pass --overwrite to replace these files "
                        "(other files in the folder are left alone)")
 
 
@@ -153,20 +152,18 @@ def _publish(tmp: Path, out: Path, names: list[str], overwrite: bool) -> None:
     except (OSError, ValueError, AttributeError):
         earlier = []
     for name in names:
-        _publish_file(tmp / name, out / name, overwrite)
+        publish_file(tmp / name, out / name, overwrite)
     for name in set(earlier) & set(OPTIONAL_FILES) - set(names):
         (out / name).unlink(missing_ok=True)
 
 
 def _cmd_integrate(args: argparse.Namespace) -> int:
-    from geoprior.cli import CLIError
-
     try:
         import_scipy()
         import OpenEXR  # noqa: F401
     except ImportError as err:
         message = str(err) if "scipy" in str(err) else "depth.exr needs the OpenEXR package: pip install OpenEXR"
-        raise CLIError(message) from None
+        raise UsageError(message) from None
     out = Path(args.output)
     inputs = [Path(p) for p in (args.normals, args.mask, args.colors, args.intrinsics) if p]
     perspective = bool(args.intrinsics) or args.focal is not None
