@@ -39,7 +39,8 @@ from geoprior.transforms import (
     working_size,
 )
 
-__all__ = ["Prediction", "Predictor", "PreparedImages", "prepare_images", "select_images", "working_size"]
+__all__ = ["Prediction", "Predictor", "PreparedImages", "prepare_images", "select_images", "uncrop_prediction",
+           "working_size"]
 
 _logger = logging.getLogger(__name__)
 
@@ -215,7 +216,7 @@ def prepare_images(
     return PreparedImages(small, small_mask, indices, roi, pad, (H, W), full_mask, int(seed), max_images)
 
 
-def _uncrop_prediction(normals: np.ndarray, prepared: PreparedImages) -> tuple[np.ndarray, np.ndarray]:
+def uncrop_prediction(normals: np.ndarray, prepared: PreparedImages) -> tuple[np.ndarray, np.ndarray]:
     """Working-grid normals [h, h, 3] -> full-frame (normals [H, W, 3] float32, valid [H, W] bool)."""
     r_s, r_e, c_s, c_e = prepared.roi
     top, bottom, left, right = prepared.pad
@@ -574,7 +575,7 @@ class Predictor:
         normals = self.predict_grid(seed=seed, pixel_samples=pixel_samples)
         elapsed = time.perf_counter() - start
         small = normals[0].permute(1, 2, 0).cpu().numpy()  # [h, h, 3]
-        full, valid = _uncrop_prediction(small, self.prepared)
+        full, valid = uncrop_prediction(small, self.prepared)
         return Prediction(normals=full, mask=valid, indices=self.prepared.indices.copy(), roi=self.prepared.roi,
                           working_size=self.prepared.working_size, tiles=self._last_tiles, seed=self.prepared.seed,
                           decoder_seed=int(seed), time_s=elapsed)

@@ -17,7 +17,7 @@ from torch import nn
 
 from geoprior.depth_normals import point_map_normals
 from geoprior.frames import opencv_to_diligent
-from geoprior.predict import _uncrop_prediction, prepare_images
+from geoprior.predict import uncrop_prediction, prepare_images
 
 __all__ = ["PriorBaseline", "PriorResult"]
 
@@ -79,5 +79,5 @@ class PriorBaseline:
             top, bottom, left, right = prepared.pad
             focal = (self.focal * r / (c_e - c_s + left + right), self.focal * r / (r_e - r_s + top + bottom))
         normals = self._normals(x, m_r, focal).float().cpu().numpy()
-        full, valid = _uncrop_prediction(normals, prepared)
+        full, valid = uncrop_prediction(normals, prepared)
         return PriorResult(full, valid, prepared.indices)

@@ -31,6 +31,7 @@ from geoprior.frames import FRAMES, Frame, convert_normals
 from geoprior.io.atomic import atomic_write
 
 __all__ = [
+    "cv2_writer",
     "IMAGE_EXTENSIONS",
     "RGB2GRAY_WEIGHTS",
     "ImageData",
@@ -419,7 +420,9 @@ def read_normals(
 # ----------------------------------------------------------------------------------------------------- writers
 
 
-def _cv2_write(image_bgr: np.ndarray, target: PathLike) -> Callable[[Path], None]:
+def cv2_writer(image_bgr: np.ndarray, target: PathLike) -> Callable[[Path], None]:
+    """A writer for :func:`~geoprior.io.atomic.atomic_write`: ``cv2.imwrite`` of ``image_bgr`` (BGR, as OpenCV
+    takes it) to the temporary path (its suffix picks the format); failures name ``target``."""
     def write(tmp: Path) -> None:
         try:
             written = cv2.imwrite(str(tmp), image_bgr)
@@ -475,7 +478,7 @@ def write_normal_png(
     background: the encoded zero vector, or 0 with ``background="black"``; see :func:`encode_normal_map`)."""
     encoded = encode_normal_map(convert_normals(np.asarray(normals, np.float32), "diligent", frame), mask,
                                 bits=bits, background=background)
-    return atomic_write(path, _cv2_write(np.ascontiguousarray(encoded[:, :, ::-1]), path), overwrite=overwrite)
+    return atomic_write(path, cv2_writer(np.ascontiguousarray(encoded[:, :, ::-1]), path), overwrite=overwrite)
 
 
 def write_normal_exr(
@@ -526,7 +529,7 @@ def write_mask(path: PathLike, mask: np.ndarray, *, overwrite: bool = False) -> 
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f"mask must be [H, W], got {mask.shape}")
-    return atomic_write(path, _cv2_write(np.where(mask, 255, 0).astype(np.uint8), path), overwrite=overwrite)
+    return atomic_write(path, cv2_writer(np.where(mask, 255, 0).astype(np.uint8), path), overwrite=overwrite)
 
 
 def write_albedo(
@@ -558,7 +561,7 @@ def write_albedo(
         raise ValueError(f"bits must be 8 or 16, got {bits}")
     top = 2**bits - 1
     levels = np.rint(top * np.clip(albedo, 0, 1)).astype(np.uint8 if bits == 8 else np.uint16)
-    return atomic_write(path, _cv2_write(np.ascontiguousarray(levels[:, :, ::-1]), path), overwrite=overwrite)
+    return atomic_write(path, cv2_writer(np.ascontiguousarray(levels[:, :, ::-1]), path), overwrite=overwrite)
 
 
 def write_error_map(
@@ -586,7 +589,7 @@ def write_error_map(
     levels = np.rint(255 * np.clip(np.where(valid, err, 0) / vmax, 0, 1)).astype(np.uint8)
     colour = cv2.applyColorMap(levels, colormap)
     colour[~valid] = 0
-    return atomic_write(path, _cv2_write(colour, path), overwrite=overwrite)
+    return atomic_write(path, cv2_writer(colour, path), overwrite=overwrite)
 
 
 def write_tiled_preview(
@@ -606,4 +609,4 @@ def write_tiled_preview(
     for k in range(num):
         r, c = divmod(k, cols)
         tiled[r * height : (r + 1) * height, c * width : (c + 1) * width] = stack[k]
-    return atomic_write(path, _cv2_write(np.ascontiguousarray(tiled[:, :, ::-1]), path), overwrite=overwrite)
+    return atomic_write(path, cv2_writer(np.ascontiguousarray(tiled[:, :, ::-1]), path), overwrite=overwrite)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from geoprior.io.atomic import atomic_write
-from geoprior.io.images import _cv2_write, write_exr
+from geoprior.io.images import cv2_writer, write_exr
 from geoprior.surface.mesh import Mesh
 
 __all__ = ["depth_png_levels", "render_preview", "write_depth", "write_depth_exr", "write_depth_npy",
@@ -62,7 +62,7 @@ def depth_png_levels(surface) -> tuple[np.ndarray, float, float]:
 def write_depth_png(path: PathLike, surface, *, overwrite: bool = False) -> Path:
     """16-bit grey PNG for viewing (see :func:`depth_png_levels`; not for measurements)."""
     levels, _, _ = depth_png_levels(surface)
-    return atomic_write(path, _cv2_write(levels, path), overwrite=overwrite)
+    return atomic_write(path, cv2_writer(levels, path), overwrite=overwrite)
 
 
 def write_depth(path: PathLike, surface, *, overwrite: bool = False) -> Path:
@@ -225,4 +225,4 @@ def render_preview(mesh: Mesh, *, size: int | None = None, yaw_deg: float = 25.0
 def write_preview(path: PathLike, mesh: Mesh, *, size: int | None = None, overwrite: bool = False) -> Path:
     """8-bit PNG of :func:`render_preview`."""
     rgb = render_preview(mesh, size=size)
-    return atomic_write(path, _cv2_write(np.ascontiguousarray(rgb[:, :, ::-1]), path), overwrite=overwrite)
+    return atomic_write(path, cv2_writer(np.ascontiguousarray(rgb[:, :, ::-1]), path), overwrite=overwrite)
