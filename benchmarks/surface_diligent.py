@@ -7,7 +7,7 @@ Perspective (the folder's K.txt), k = 2, tol 1e-4, max_iter 150; the score is th
 over the mask after scaling the estimate by the median of ground truth / estimate. Prints one row per object and
 scheme: MADE, the authors' figure, re-weighting iterations, CG steps, wall and CPU time of ``integrate``.
 ``--reader float64`` decodes ``normal_map.png`` (16-bit, (n + 1) / 2) in float64 as the authors do;
-``geoprior`` uses :func:`geoprior.io.images.read_normal_map` (float32, renormalised), as ``geoprior integrate``
+``geoprior`` uses :func:`geoprior.io.images.read_normals` (float32, renormalised), as ``geoprior integrate``
 does. Not a test.
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geoprior.io.images import read_image_native, read_mask, read_normal_map
+from geoprior.io.images import read_image_native, read_mask, read_normals
 from geoprior.surface import PerspectiveCamera, integrate, read_intrinsics
 
 #: Cao et al.'s code, k = 2, perspective (mm), as given in ../shared/real_dev/README.md.
@@ -37,7 +37,7 @@ def load_object(folder: Path, reader: str = "float64"
         image = read_image_native(folder / "normal_map.png")
         normals = image.pixels.astype(np.float64) / (2**image.bit_depth - 1) * 2 - 1
     else:
-        normals = read_normal_map(folder / "normal_map.png").astype(np.float64)
+        normals = read_normals(folder / "normal_map.png").normals.astype(np.float64)
     mask = read_mask(folder / "mask.png")
     depth_gt = np.load(folder / "depth_gt.npz")["depth_gt"].astype(np.float64)
     return normals, mask, read_intrinsics(folder / "K.txt"), depth_gt

@@ -339,7 +339,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
                         protocol=args.protocol, shading=_shading_mode(args))
     stage = result.refinement
-    albedo = stage.albedo if stage is not None and stage.applied else None
+    albedo = stage.albedo if stage is not None else None  # None unless the stage applied
     with staging_folder(dest) as tmp:
         written = write_layout(tmp, name, result.normals, result.mask, layout=args.layout, frame=args.frame,
                                formats=args.format, albedo=albedo, root=out,
@@ -388,7 +388,7 @@ def _shading_record(mode: str | None, stage: Any) -> dict[str, Any]:
     if stage is None:
         return {"mode": mode or "off", "applied": False, "reason": "shading off"}
     return {"mode": mode, "applied": bool(stage.applied), "reason": stage.reason, "statistics": stage.statistics,
-            "thresholds": dict(THRESHOLDS), "albedo": bool(stage.applied and stage.albedo is not None)}
+            "thresholds": dict(THRESHOLDS), "albedo": stage.albedo is not None}
 
 
 def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Namespace) -> dict[str, Any]:

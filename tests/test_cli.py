@@ -367,7 +367,7 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
     albedo = cv2.imread(str(tmp_path / "auto" / "blobPNG" / "albedo.png"), cv2.IMREAD_UNCHANGED)
     assert albedo is not None and albedo.shape[:2] == (48, 48) and albedo[~read_mask_png(tmp_path / "auto")].max() == 0
     assert maes["on"] == pytest.approx(maes["auto"])  # auto applied it: the same normals
-    assert maes["auto"] < 8.0 < maes["off"]  # measured 5.21 against 12.81
+    assert maes["auto"] < 8.0 < maes["off"]  # measured 5.53 against 12.81
 
 
 def read_mask_png(out: Path) -> np.ndarray:

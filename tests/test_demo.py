@@ -30,7 +30,7 @@ def test_demo_writes_pictures_and_results(tmp_path):
     # measured 11.12 (seed 0), 12.81 (1), 9.93 (2) deg; band = that range widened by its width on each side. Random
     # weights score ~80, 512² defaults fail the band only in time, a lost preset fails to load.
     assert 7.0 <= results["methods"]["geounips"]["mae_deg"] <= 15.7
-    # the same K = 16 normals refined with the shading, no lights given: measured 5.09 (seed 0), 5.79 (1), 5.52 (2)
+    # the same K = 16 normals refined with the shading, no lights given: measured 4.74 (seed 0), 5.53 (1), 2.96 (2)
     # deg at 48²; the bar is 8 deg, and the network alone is above it
     shading = results["methods"]["geounips+shading"]
     assert not shading["calibrated"] and shading["mae_deg"] <= 8.0 < results["methods"]["geounips"]["mae_deg"]
@@ -42,7 +42,7 @@ def test_demo_writes_pictures_and_results(tmp_path):
     by_k = results["methods"]["geounips"]["by_k"]
     assert set(by_k) == {"K=16", "K=1"} and by_k["K=16"]["mae_deg"] == results["methods"]["geounips"]["mae_deg"]
     sidecar = json.loads((Path(results["checkpoint"]).with_suffix(".json")).read_text())
-    # K = 1 (one image, the prior's part): measured 11.67 deg (seed 0) at 48², about the K = 16 figure, as the
+    # K = 1 (one image, the prior's part): measured 11.67 deg (seed 0; 12.71 / 12.10 for seeds 1 / 2) at 48², about the K = 16 figure, as the
     # network ignores most shading; band +-4 deg
     assert by_k["K=1"]["mae_deg"] == pytest.approx(11.67, abs=4.0)
     assert results["model"] == sidecar["what"]  # one line: what the model is

@@ -27,7 +27,6 @@ from geoprior.shading import UncalibratedResult, uncalibrated_ps
 
 __all__ = [
     "ObjectRecord",
-    "shading_mode",
     "ObjectResult",
     "evaluate_dataset",
     "evaluate_object",
@@ -38,6 +37,7 @@ __all__ = [
     "records_to_json",
     "records_to_table",
     "run_object",
+    "shading_mode",
 ]
 
 _logger = logging.getLogger(__name__)

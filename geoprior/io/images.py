@@ -31,12 +31,12 @@ from geoprior.frames import FRAMES, Frame, convert_normals
 from geoprior.io.atomic import atomic_write
 
 __all__ = [
-    "cv2_writer",
     "IMAGE_EXTENSIONS",
     "RGB2GRAY_WEIGHTS",
     "ImageData",
     "MaskData",
     "NormalMap",
+    "cv2_writer",
     "decode_normal_map",
     "encode_normal_map",
     "read_image",
