@@ -25,7 +25,8 @@ from geoprior.checkpoint import CheckpointError, load_strict, save_safetensors, 
 
 from .widen import extra_parameter_names, extra_parameters
 
-__all__ = ["GraftedNetwork", "build_graft", "check_graft_options", "host_for_graft", "load_grafted", "save_grafted",
+__all__ = ["GraftedNetwork", "build_graft", "check_graft_options", "host_for_graft", "load_baseline_weights",
+           "load_grafted", "save_grafted",
            "split_counts", "unchanged_on_failure"]
 
 _logger = logging.getLogger(__name__)
@@ -297,3 +298,27 @@ def load_grafted(model: GraftedNetwork, path_or_state: str | Path | Mapping[str,
         sd.update({f"geometry.{k}": v for k, v in model.geometry.state_dict().items()})
     load_strict(model, sd, source=source)
     return model
+
+
+def load_baseline_weights(model: nn.Module, path_or_state: str | Path | Mapping[str, Tensor], *, label: str,
+                          filter_fn: Callable[[Mapping[str, Tensor]], dict[str, Tensor]],
+                          ignore_prefixes: Sequence[str] = (), filename: str | None = None,
+                          revision: str | None = None, sha256: str | None = None) -> nn.Module:
+    """A baseline's weights into a plain host (every key must match) or a :class:`GraftedNetwork` (the graft's new
+    ``*_extra`` tensors keep their values), strictly; keys under ``ignore_prefixes`` keep the host's.
+
+    ``path_or_state``: a state dict, or weights named as :func:`geoprior.hub.resolve_weights` names them (file,
+    folder, Hub repo id, with ``filename`` / ``revision`` / ``sha256``); ``filter_fn`` takes the file's keys to the
+    host's. A host built under :func:`geoprior.checkpoint.parameters_on_meta` takes the file's tensors (one copy).
+    """
+    raw, where = state_dict_from(path_or_state, filename=filename, revision=revision, sha256=sha256)
+    source = f"{label} {where}"
+    sd = filter_fn(raw)
+    ignore = tuple(ignore_prefixes)
+    if isinstance(model, GraftedNetwork):
+        return model.load_baseline_state_dict(sd, ignore_prefixes=ignore, source=source)
+    if ignore:
+        sd = {k: v for k, v in sd.items() if not k.startswith(ignore)}
+        sd.update({k: v for k, v in model.state_dict().items() if k.startswith(ignore)})
+    return load_strict(model, sd, source=source)
+

@@ -44,13 +44,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from geoprior.baselines.sdm_unips import divide_polyphase, merge_polyphase
-from geoprior.checkpoint import CheckpointError, load_strict, state_dict_from, strip_prefix
-from geoprior.context import gaussian_kernel, smoothing_kernel_size
+from geoprior.checkpoint import CheckpointError, strip_prefix
 from geoprior.decoder import GLCAggregation, GLCUpsample
+from geoprior.decoder.context import gaussian_kernel, smoothing_kernel_size
 from geoprior.layers import CommunicationBlock
 
 from .glc_graft import AGGREGATION_BLOCK, UPSAMPLE_BLOCK, GLCGraft
-from .grafting import GraftedNetwork, build_graft
+from .grafting import GraftedNetwork, build_graft, load_baseline_weights
 from .widen import concat_like, dense_like
 
 __all__ = ["LinoUniPSStandIn", "GraftedLinoUniPS", "graft", "filter_lino_unips", "load_lino_unips",
@@ -124,7 +124,10 @@ class _LinoPredictionHead(nn.Module):
 
 
 class _LinoRegressor(nn.Module):
-    """Attention across the m pixels of a set, then normal + confidence. [m, d] -> ([1, m, 3], None, None, [1, m, 1])."""
+    """Attention across the m pixels of a set, then normal + confidence.
+
+    [m, d] -> ([1, m, 3], None, None, [1, m, 1]).
+    """
 
     def __init__(self, dim: int = 384, *, device=None, dtype=None) -> None:
         super().__init__()
@@ -200,12 +203,12 @@ class LinoUniPSStandIn(nn.Module):
         return nout.T.reshape(3, H, W)
 
     def model_step(self, batch: Mapping[str, Tensor]) -> Tensor:
-        I, M = batch["imgs"], batch["mask"]
-        B, C, H, W, N = I.shape
+        images, M = batch["imgs"], batch["mask"]
+        B, C, H, W, N = images.shape
         P = self.patch_size
         out = []
         for b in range(B):
-            imgs = divide_polyphase(I[b].permute(3, 0, 1, 2), P)  # [N, S, 3, P, P]
+            imgs = divide_polyphase(images[b].permute(3, 0, 1, 2), P)  # [N, S, 3, P, P]
             masks = divide_polyphase(M[b : b + 1], P)[0]  # [S, 1, P, P]
             patches = [self._decode_patch(imgs[:, s], masks[s]) for s in range(masks.shape[0])]
             out.append(merge_polyphase(torch.stack(patches)[None])[0])
@@ -292,20 +295,11 @@ def load_lino_unips(model: nn.Module, path_or_state: str | Path | Mapping[str, T
     ``image_encoder.*`` and keeps the host's. Any other missing, unexpected or mis-shaped key raises
     :class:`~geoprior.checkpoint.CheckpointError` naming the keys.
     Default: ``"lino-unips"`` (``houyuanchen/lino``, ``lino.pth``).
-    ``path_or_state`` may also name weights as :func:`geoprior.hub.resolve_weights` does (file, folder, Hub repo id,
-    with ``filename`` / ``revision`` / ``sha256``); a host built under :func:`geoprior.checkpoint.parameters_on_meta`
-    takes the file's tensors (one copy of the weights).
+    ``path_or_state`` and the Hub options: see :func:`~geoprior_adapters.grafting.load_baseline_weights`.
     """
-    raw, where = state_dict_from(path_or_state, filename=filename, revision=revision, sha256=sha256)
-    source = f"LINO-UniPS {where}"
-    sd = filter_lino_unips(raw)
     host = model.host if isinstance(model, GraftedNetwork) else model
     if skip_encoder is None:
         skip_encoder = isinstance(host, LinoUniPSStandIn)
-    ignore = ("image_encoder.",) if skip_encoder else ()
-    if isinstance(model, GraftedNetwork):
-        return model.load_baseline_state_dict(sd, ignore_prefixes=ignore, source=source)
-    if ignore:
-        sd = {k: v for k, v in sd.items() if not k.startswith(ignore)}
-        sd.update({k: v for k, v in model.state_dict().items() if k.startswith(ignore)})
-    return load_strict(model, sd, source=source)
+    return load_baseline_weights(model, path_or_state, label="LINO-UniPS", filter_fn=filter_lino_unips,
+                                 ignore_prefixes=("image_encoder.",) if skip_encoder else (), filename=filename,
+                                 revision=revision, sha256=sha256)

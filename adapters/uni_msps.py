@@ -110,7 +110,8 @@ class UniMSPSStandIn(nn.Module):
         f = {"device": device, "dtype": dtype}
         self.num_stages = len(dims)
         for i, d in enumerate(dims):
-            setattr(self, f"patch_embed{i + 1}", _PatchEmbed(c_in if i == 0 else dims[i - 1], d, 1 if i == 0 else 2, **f))
+            setattr(self, f"patch_embed{i + 1}",
+                    _PatchEmbed(c_in if i == 0 else dims[i - 1], d, 1 if i == 0 else 2, **f))
             setattr(self, f"pool_block{i + 1}", _PoolBlock(d, **f))
         rev = [0, *dims[::-1]]  # up_block{i+1}: (previous output + pool) -> next pool's width
         for i in range(self.num_stages - 1):

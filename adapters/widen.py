@@ -124,7 +124,8 @@ class WidenedLinear(Widened):
         return out
 
     def extra_repr(self) -> str:
-        return f"in_features={self.base_in}+{self.extra_in}, out_features={self.out_features}, bias={self.bias is not None}"
+        return (f"in_features={self.base_in}+{self.extra_in}, out_features={self.out_features}, "
+                f"bias={self.bias is not None}")
 
 
 class GroupLayerNorm(Widened):
@@ -181,7 +182,8 @@ class _WidenedConvBase(Widened):
 
 
 class WidenedConv2d(_WidenedConvBase):
-    """Conv2d on [B, base_in + extra_in, H, W]; ``weight`` [out, base_in, k, k], ``weight_extra`` [out, extra_in, k, k]."""
+    """Conv2d on [B, base_in + extra_in, H, W]; ``weight`` [out, base_in, k, k],
+    ``weight_extra`` [out, extra_in, k, k]."""
 
     def __init__(self, conv: nn.Conv2d, extra_in: int) -> None:
         super().__init__(conv, extra_in)
@@ -204,7 +206,8 @@ class WidenedConv2d(_WidenedConvBase):
 
 
 class WidenedConvTranspose2d(_WidenedConvBase):
-    """ConvTranspose2d on [B, base_in + extra_in, H, W]; ``weight`` [base_in, out, k, k], ``weight_extra`` [extra_in, out, k, k]."""
+    """ConvTranspose2d on [B, base_in + extra_in, H, W]; ``weight`` [base_in, out, k, k],
+    ``weight_extra`` [extra_in, out, k, k]."""
 
     def __init__(self, conv: nn.ConvTranspose2d, extra_in: int) -> None:
         super().__init__(conv, extra_in)

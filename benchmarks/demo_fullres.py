@@ -12,7 +12,7 @@ on the analytic blob of ``geoprior demo`` rendered at 512², in two modes:
 
 Each is timed with one worker (torch on ``--threads``) and with ``--threads`` workers of one intra-op thread each
 (the Predictor's default on a CPU). With 6 images or more, a row ``+ shading`` follows each run: the same normals
-refined with the images' shading (:func:`geoprior.refine.refine_with_shading`, at full resolution); its time
+refined with the images' shading (:func:`geoprior.shading.refine.refine_with_shading`, at full resolution); its time
 column is the refinement alone.
 
     python benchmarks/demo_fullres.py [--k 1,16] [--threads 2] [--checkpoint PATH]
@@ -30,8 +30,8 @@ import torch
 from geoprior.eval.metrics import mean_angular_error
 from geoprior.models import GeoUniPS
 from geoprior.predict import Predictor
-from geoprior.refine import MIN_REFINE_IMAGES, refine_with_shading
-from geoprior.synthetic import render_blob
+from geoprior.render.blob import render_blob
+from geoprior.shading.refine import MIN_REFINE_IMAGES, refine_with_shading
 
 
 def main() -> None:

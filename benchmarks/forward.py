@@ -89,7 +89,8 @@ def analytic_tflop(K: int, chunk_sizes: list[int], n_pixels: int) -> dict[str, f
     """FLOPs of each stage from the spec's formulas (2 × multiply-accumulates), in TFLOP."""
     f_pix = 22_105_280 * K + 13_312 * K**2 + 2_162_688
     regress = sum(10_134_528 * n + 6_144 * n**2 for n in chunk_sizes)
-    return {"geometry aggregator": (2862.5 * K + 185.6 * K**2) / 1e3, "light aggregator": (924.3 * K + 0.0675 * K**2) / 1e3,
+    return {"geometry aggregator": (2862.5 * K + 185.6 * K**2) / 1e3,
+            "light aggregator": (924.3 * K + 0.0675 * K**2) / 1e3,
             "DPT heads": 231.2 * K / 1e3, "decoder per-pixel": n_pixels * f_pix / 1e12,
             "decoder regressors": regress / 1e12}
 
@@ -263,7 +264,8 @@ def main() -> None:
             rows = json.loads(out.read_text())
             print("\n| K | geometry branch s (frame+global) | geometry branch s (frame_only) |\n|---|---|---|")
             for K in (1, 2, 4, 8):
-                a, b = (next(r["seconds"] for r in rows if r["K"] == K and r["frame_only"] == fo) for fo in (False, True))
+                a, b = (next(r["seconds"] for r in rows if r["K"] == K and r["frame_only"] == fo)
+                        for fo in (False, True))
                 print(f"| {K} | {a:.1f} | {b:.1f} |")
 
 

@@ -6,7 +6,7 @@ a centred disc mask (radius 145/512 of the side: 66,009 pixels at 512²), chunks
 warm-up run then the timed runs (``torch.cuda.synchronize`` around each). Each configuration stops being
 scheduled once ``--budget-s`` is spent, so the whole run fits a 10-minute slot on one H100:
 
-    python benchmarks/forward_gpu.py                          # cuda, K=16, 512 and 1024, fp32/mixed/bf16, frame_only off/on
+    python benchmarks/forward_gpu.py   # cuda, K=16, 512 and 1024, fp32/mixed/bf16, frame_only off/on
     python benchmarks/forward_gpu.py --device cpu --preset tiny --sizes 64 --K 2 --repeats 1   # CPU smoke test
 
 Not a test: pytest never collects this folder.

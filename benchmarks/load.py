@@ -75,7 +75,7 @@ def _write_safetensors_streaming(meta_state: dict[str, torch.Tensor], path: Path
 
 def write_files(preset: str, formats: list[str], cases: list[str], folder: Path, seed: int = 0) -> dict[str, Path]:
     """GeoUniPS checkpoints (official ``module.`` keys in .pt, our keys in .safetensors) and a VGGT-style file."""
-    from geoprior import GeoUniPS, GeometryBranch
+    from geoprior import GeometryBranch, GeoUniPS
     from geoprior.checkpoint import read_state_dict
 
     files: dict[str, Path] = {}
@@ -114,8 +114,9 @@ def _reset_peak() -> None:
 
 
 def _load(case: str, path: Path, preset: str) -> torch.nn.Module:
-    from geoprior import GeoUniPS, GeometryBranch
-    from geoprior.checkpoint import filter_geounips_official, load_strict, read_state_dict
+    from geoprior import GeometryBranch, GeoUniPS
+    from geoprior.checkpoint import load_strict, read_state_dict
+    from geoprior.models.sidecar import filter_geounips_official
 
     if case == "copy":  # as before: torch files read whole; safetensors' load_file was mapped already
         model = GeoUniPS.from_preset(preset)

@@ -21,10 +21,10 @@ import torch
 
 from geoprior.eval.metrics import angular_error_map, gt_valid_mask
 from geoprior.eval.runner import find_objects, native_images
-from geoprior.io.datasets import read_object
+from geoprior.io.objects import read_object
 from geoprior.models import GeoUniPS
 from geoprior.predict import Predictor
-from geoprior.synthetic import render_blob
+from geoprior.render.blob import render_blob
 
 
 def _mean_angle(a: np.ndarray, b: np.ndarray) -> float:

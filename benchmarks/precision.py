@@ -36,7 +36,8 @@ CAST_STAGES = {"geometry": ("geometry",), "light": ("light",),
                "decoder": ("decoder.glc_upsample_base", "decoder.glc_aggregation_base", "decoder.glc_upsample",
                            "decoder.glc_aggregation", "decoder.img_embedding"),
                "regressor": ("decoder.regressor_base.comm", "decoder.regressor.comm"),
-               "head": ("decoder.regressor_base.prediction_normal.regression", "decoder.regressor.prediction_normal.regression")}
+               "head": ("decoder.regressor_base.prediction_normal.regression",
+                        "decoder.regressor.prediction_normal.regression")}
 
 
 def disc(size: int, frac: float = 145 / 512) -> Tensor:
@@ -47,7 +48,7 @@ def disc(size: int, frac: float = 145 / 512) -> Tensor:
 
 def inputs(args) -> tuple[Tensor, Tensor]:
     if args.scene == "blob":
-        from geoprior.synthetic import render_blob
+        from geoprior.render.blob import render_blob
 
         scene = render_blob(args.resolution, args.K, seed=args.seed)
         images = torch.from_numpy(scene.images).permute(0, 3, 1, 2)[None]

@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geoprior.cli import load_model
 from geoprior.eval import mean_angular_error
 from geoprior.eval.metrics import gt_valid_mask
 from geoprior.eval.runner import run_object
-from geoprior.io.datasets import read_object
+from geoprior.io.objects import read_object
+from geoprior.models.pretrained import load_model
 from geoprior.predict import Predictor
-from geoprior.synthetic import render_blob, write_diligent
+from geoprior.render.blob import render_blob, write_diligent
 
 OBJECTS = ("ballPNG", "catPNG", "readingPNG")
 

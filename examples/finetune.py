@@ -9,7 +9,7 @@ minutes (about 4 on 2 cores) and prints the training loss falling and the valida
     python examples/finetune.py --checkpoint sdm_unips.pytmodel --vggt VGGT-1B/model.pt --steps 2000
     python examples/finetune.py --data scenes/                # PS-Perp scenes from `geoprior render`
 
-Scenes: analytic glossy blobs (``geoprior.synthetic``) rendered in memory, or ``--data`` folders read with
+Scenes: analytic glossy blobs (``geoprior.render.blob``) rendered in memory, or ``--data`` folders read with
 ``geoprior.data.PSPerpDataset``. Loss: MSE between predicted and true normals on the mask.
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ from geoprior_adapters.sdm_unips import graft, load_sdm_unips
 
 def blob_scenes(count: int, size: int, num_images: int, seed: int) -> list[dict[str, torch.Tensor]]:
     """``count`` scenes: images [K, 3, S, S] (each divided by its max), mask [1, S, S], normal [3, S, S]."""
-    from geoprior.synthetic import render_blob
+    from geoprior.render.blob import render_blob
 
     scenes = []
     for i in range(count):
@@ -71,8 +71,8 @@ def validate(model, scenes, args) -> float:
     maes = []
     for i in range(0, len(scenes), args.batch):
         batch = scenes[i:i + args.batch]
-        I, M, n = sdm_inputs(batch)
-        pred = model(I, M, n, args.decoder_res, args.size, generator=torch.Generator().manual_seed(0))[0]
+        imgs, M, n = sdm_inputs(batch)
+        pred = model(imgs, M, n, args.decoder_res, args.size, generator=torch.Generator().manual_seed(0))[0]
         maes.append(masked_loss_and_mae(pred, batch)[1])
     model.train()
     return float(np.mean(maes))
@@ -128,8 +128,8 @@ def main() -> None:
     start, losses = time.perf_counter(), []
     for step in range(1, args.steps + 1):
         batch = [train_set[i] for i in rng.choice(len(train_set), args.batch, replace=False)]
-        I, M, n = sdm_inputs(batch)
-        pred = model(I, M, n, args.decoder_res, args.size, generator=g)[0]
+        imgs, M, n = sdm_inputs(batch)
+        pred = model(imgs, M, n, args.decoder_res, args.size, generator=g)[0]
         loss, _ = masked_loss_and_mae(pred, batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()

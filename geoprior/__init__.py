@@ -1,6 +1,15 @@
 """geoprior: geometric priors from frozen 3-D foundation models for universal photometric stereo."""
-from .branches import (Aggregator, DinoV2, DPTHead, FeatureBranch, GeometryBranch, LightBranch, MoGeBackbone,
-                       TokenBackbone)
+from . import _moved
+from .branches import (
+    Aggregator,
+    DinoV2,
+    DPTHead,
+    FeatureBranch,
+    GeometryBranch,
+    LightBranch,
+    MoGeBackbone,
+    TokenBackbone,
+)
 from .checkpoint import CheckpointError, load_strict, read_state_dict
 from .config import AggregatorConfig, BranchConfig, DecoderConfig, DPTConfig, GeoUniPSConfig, MoGeConfig
 from .decoder import PixelDecoder
@@ -8,11 +17,13 @@ from .hub import resolve_weights
 from .models import GeoUniPS, get_config, list_presets, register_preset
 from .predict import Predictor
 
+_moved.install()  # old import paths of moved modules keep working, with a warning (see _moved.MOVED)
+
 __version__ = "0.1.0"
 
 __all__ = [
-    "GeoUniPS", "Predictor", "GeometryBranch", "LightBranch", "PixelDecoder", "FeatureBranch", "TokenBackbone", "Aggregator",
-    "DinoV2", "DPTHead", "MoGeBackbone", "MoGeConfig", "GeoUniPSConfig", "AggregatorConfig", "BranchConfig", "DPTConfig", "DecoderConfig",
-    "get_config", "list_presets", "register_preset", "CheckpointError", "load_strict", "read_state_dict",
-    "resolve_weights",
+    "GeoUniPS", "Predictor", "GeometryBranch", "LightBranch", "PixelDecoder", "FeatureBranch", "TokenBackbone",
+    "Aggregator", "DinoV2", "DPTHead", "MoGeBackbone", "MoGeConfig", "GeoUniPSConfig", "AggregatorConfig",
+    "BranchConfig", "DPTConfig", "DecoderConfig", "get_config", "list_presets", "register_preset", "CheckpointError",
+    "load_strict", "read_state_dict", "resolve_weights",
 ]

@@ -205,8 +205,14 @@ def _local_hint(repo_id: str, filename: str) -> str:
 
 def _download(repo_id: str, filename: str | None, revision: str | None) -> Path:
     from huggingface_hub import hf_hub_download
-    from huggingface_hub.errors import (EntryNotFoundError, GatedRepoError, HFValidationError, LocalEntryNotFoundError,
-                                        RepositoryNotFoundError, RevisionNotFoundError)
+    from huggingface_hub.errors import (
+        EntryNotFoundError,
+        GatedRepoError,
+        HFValidationError,
+        LocalEntryNotFoundError,
+        RepositoryNotFoundError,
+        RevisionNotFoundError,
+    )
 
     cache, offline = hub_cache_dir(), _offline()
     where = f"{repo_id}" + (f"@{revision}" if revision else "")

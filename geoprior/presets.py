@@ -5,31 +5,26 @@ from __future__ import annotations
 from dataclasses import replace
 
 from .config import AggregatorConfig, BranchConfig, DecoderConfig, DPTConfig, GeoUniPSConfig, MoGeConfig
+from .registry import Registry
 
 __all__ = ["register_preset", "get_config", "list_presets"]
 
-_PRESETS: dict[str, GeoUniPSConfig] = {}
+_PRESETS: Registry[GeoUniPSConfig] = Registry("preset")
 
 
 def register_preset(name: str, config: GeoUniPSConfig) -> GeoUniPSConfig:
-    if name in _PRESETS:
-        raise ValueError(f"preset {name!r} is already registered")
-    _PRESETS[name] = config
-    return config
+    """Add ``config`` under ``name`` (ValueError if the name is taken); returns it."""
+    return _PRESETS.add(name, config)
 
 
 def get_config(name: str | GeoUniPSConfig) -> GeoUniPSConfig:
     """The configuration of a preset (a config object passes through)."""
-    if isinstance(name, GeoUniPSConfig):
-        return name
-    try:
-        return _PRESETS[name]
-    except KeyError:
-        raise ValueError(f"unknown preset {name!r}; known: {', '.join(list_presets())}") from None
+    return name if isinstance(name, GeoUniPSConfig) else _PRESETS.get(name)
 
 
 def list_presets() -> list[str]:
-    return sorted(_PRESETS)
+    """The preset names, sorted."""
+    return _PRESETS.names()
 
 
 PAPER = register_preset("paper", GeoUniPSConfig())

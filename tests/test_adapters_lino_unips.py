@@ -7,12 +7,11 @@ import copy
 import numpy as np
 import pytest
 import torch
-
 from adapters_util import check_freezing_policy, check_training_step, flags, read_key_listing
+
 from geoprior.checkpoint import CheckpointError
 from geoprior_adapters import load_grafted, save_grafted
-from geoprior_adapters.lino_unips import (DECODER_PREFIXES, LinoUniPSStandIn, filter_lino_unips, graft,
-                                          load_lino_unips)
+from geoprior_adapters.lino_unips import DECODER_PREFIXES, LinoUniPSStandIn, filter_lino_unips, graft, load_lino_unips
 
 RES, PATCH, GEO = 24, 12, 28  # 2x2 polyphase sub-images of 12² (canonical 6); geometry at 28 = 2 x 14 patches
 
@@ -34,10 +33,10 @@ def net() -> LinoUniPSStandIn:
 
 def _batch(res: int, dtype=torch.float32) -> dict:
     g = torch.Generator().manual_seed(2)
-    I = torch.rand(1, 3, res, res, 3, generator=g) + 0.1
+    imgs = torch.rand(1, 3, res, res, 3, generator=g) + 0.1
     M = torch.zeros(1, 1, res, res)
     M[..., res // 2 - 5 : res // 2 + 5, res // 2 - 4 : res // 2 + 6] = 1
-    return {"imgs": I.to(dtype), "mask": M.to(dtype)}
+    return {"imgs": imgs.to(dtype), "mask": M.to(dtype)}
 
 
 def _run(model, batch, seed: int = 3) -> torch.Tensor:
@@ -96,7 +95,8 @@ def test_training_step_freezing_and_frozen_geometry(net, branch):
     grafted = graft(net, branch, geometry_resolution=GEO, widen_aggregation=True)
     check_freezing_policy(grafted, flags(net))
     check_training_step(grafted, lambda m: _run(m, _batch(PATCH)))
-    assert flags(grafted.eval().host) == {**flags(net), **{n: True for n in flags(grafted.host) if n.endswith("_extra")}}
+    assert flags(grafted.eval().host) == {**flags(net),
+                                          **{n: True for n in flags(grafted.host) if n.endswith("_extra")}}
 
 
 def test_save_reload(net, branch, tmp_path):

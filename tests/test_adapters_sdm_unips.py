@@ -5,8 +5,8 @@ import copy
 
 import pytest
 import torch
-
 from adapters_util import check_freezing_policy, check_training_step, flags, read_key_listing
+
 from geoprior.branches import GeometryBranch
 from geoprior.checkpoint import CheckpointError
 from geoprior_adapters import load_grafted, save_grafted
@@ -43,10 +43,10 @@ def net() -> SDMUniPSNet:
 @pytest.fixture(scope="module")
 def inputs() -> tuple:
     g = torch.Generator().manual_seed(2)
-    I = torch.rand(1, 3, RES, RES, 3, generator=g) + 0.1
+    imgs = torch.rand(1, 3, RES, RES, 3, generator=g) + 0.1
     M = torch.zeros(1, 1, RES, RES)
     M[..., 24:34, 26:36] = 1
-    return I, M, torch.tensor([[3]]), torch.tensor([[RES]]), torch.tensor([[CANON]])
+    return imgs, M, torch.tensor([[3]]), torch.tensor([[RES]]), torch.tensor([[CANON]])
 
 
 def _normals(model, inputs) -> torch.Tensor:
@@ -82,10 +82,10 @@ def test_graft_is_bit_exact_bfloat16_channels_last(branch, widen_aggregation):
     host.image_encoder.register_forward_hook(lambda m, a, out: glcs.append(out))
     grafted.host.image_encoder.register_forward_hook(lambda m, a, out: glcs.append(out))  # after the graft's hook
     g = torch.Generator().manual_seed(2)
-    I = (torch.rand(1, 3, CANON, CANON, 3, generator=g) + 0.1).to(torch.bfloat16)
+    imgs = (torch.rand(1, 3, CANON, CANON, 3, generator=g) + 0.1).to(torch.bfloat16)
     M = torch.zeros(1, 1, CANON, CANON, dtype=torch.bfloat16)
     M[..., 10:20, 12:22] = 1
-    args = (I, M, torch.tensor([[3]]), torch.tensor([[CANON]]), torch.tensor([[CANON]]))
+    args = (imgs, M, torch.tensor([[3]]), torch.tensor([[CANON]]), torch.tensor([[CANON]]))
     with torch.no_grad():
         ref = host(*args, generator=torch.Generator().manual_seed(3))
         out = grafted(*args, generator=torch.Generator().manual_seed(3))
@@ -127,8 +127,8 @@ def test_save_reload_and_baseline_checkpoint(branch, inputs, tmp_path):
         expected = _normals(grafted.eval(), inputs)
     path = save_grafted(grafted, tmp_path / "grafted.safetensors")
     torch.manual_seed(10)
-    other = graft(SDMUniPSNet(pixel_samples=48, **SMALL), GeometryBranch.from_preset("micro"), geometry_resolution=GEO_RES,
-                  widen_aggregation=True, inplace=True)
+    other = graft(SDMUniPSNet(pixel_samples=48, **SMALL), GeometryBranch.from_preset("micro"),
+                  geometry_resolution=GEO_RES, widen_aggregation=True, inplace=True)
     load_grafted(other, path)
     with torch.no_grad():
         assert torch.equal(_normals(other.eval(), inputs), expected)

@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from adapters_util import check_freezing_policy, check_training_step, flags
+
 from geoprior.branches import GeometryBranch
 from geoprior.checkpoint import CheckpointError
 from geoprior_adapters import load_grafted, save_grafted
-from geoprior_adapters.uni_msps import (SITES, UniMSPSDriverStandIn, UniMSPSStandIn, filter_uni_msps, graft,
-                                        load_uni_msps)
+from geoprior_adapters.uni_msps import (
+    SITES,
+    UniMSPSDriverStandIn,
+    UniMSPSStandIn,
+    filter_uni_msps,
+    graft,
+    load_uni_msps,
+)
 
 RES, GEO_RES = 32, 28
 SMALL = (8, 16, 32, 64)  # reduced widths keep the weight files of the checkpoint tests small
@@ -153,7 +159,8 @@ def small_driver() -> UniMSPSDriverStandIn:
 
 
 def test_driver_weights_layouts_load_strictly(small_driver, branch, driver_input, tmp_path):
-    """The layout upstream's ``load_weights`` reads: ``Net_first.*`` + ``Net_stage.*`` (plain, wrapped, DataParallel)."""
+    """The layout upstream's ``load_weights`` reads: ``Net_first.*`` + ``Net_stage.*``
+    (plain, wrapped, DataParallel)."""
     driver = small_driver
     sd = driver.state_dict()
     files = {"plain": sd, "wrapped": {"state_dict": sd}, "parallel": {f"module.{k}": v for k, v in sd.items()}}
@@ -165,7 +172,8 @@ def test_driver_weights_layouts_load_strictly(small_driver, branch, driver_input
         load_uni_msps(fresh, tmp_path / f"{name}.pth", decoder_only=False)
         with torch.no_grad():
             assert torch.equal(fresh.process(driver_input, 2)["n"], ref), name
-    single = load_uni_msps(UniMSPSStandIn(c_in=6, dims=SMALL), tmp_path / "plain.pth", sub_network="Net_stage", decoder_only=False)
+    single = load_uni_msps(UniMSPSStandIn(c_in=6, dims=SMALL), tmp_path / "plain.pth", sub_network="Net_stage",
+                           decoder_only=False)
     assert all(torch.equal(v, sd[f"Net_stage.{k}"]) for k, v in single.state_dict().items())
     # default for the stand-ins: only the decoder (its encoder is not the real one)
     torch.manual_seed(12)
@@ -185,11 +193,13 @@ def test_uni_msps_key_problems_are_named(small_driver, branch):
     with pytest.raises(CheckpointError, match=r"unexpected \(1\): Net_first\.light_block1\.enc\.0\.mab\.fc_q\.weight"):
         load_uni_msps(fresh, {**sd, "Net_first.light_block1.enc.0.mab.fc_q.weight": torch.zeros(1)},
                       decoder_only=False)
-    with pytest.raises(CheckpointError, match=r"mis-shaped \(1\): Net_first\.up_block2\.0\.bias: file \[2\] vs model \[32\]"):
+    with pytest.raises(CheckpointError,
+                       match=r"mis-shaped \(1\): Net_first\.up_block2\.0\.bias: file \[2\] vs model \[32\]"):
         load_uni_msps(fresh, {**sd, "Net_first.up_block2.0.bias": torch.zeros(2)}, decoder_only=False)
     with pytest.raises(CheckpointError, match=r"'Net_first\.output_block\.weight', 'Net_stage\.output_block\.weight'"):
         filter_uni_msps({"x.weight": torch.zeros(1)})
     with pytest.raises(CheckpointError, match="under 'Net_stage'"):
         filter_uni_msps(net.state_dict(), sub_network="Net_stage")
     with pytest.raises(CheckpointError, match=r"\['Net_stage\.output_block\.weight'\] missing"):
-        load_uni_msps(UniMSPSDriverStandIn(dims=SMALL), {f"module.Net_first.{k}": v for k, v in net.state_dict().items()})
+        load_uni_msps(UniMSPSDriverStandIn(dims=SMALL),
+                      {f"module.Net_first.{k}": v for k, v in net.state_dict().items()})

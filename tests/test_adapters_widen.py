@@ -6,9 +6,19 @@ import torch
 from torch import nn
 
 from geoprior.layers import SAB, MultiHeadAttentionBlock
-from geoprior_adapters.widen import (GroupLayerNorm, WidenedConv2d, WidenedConvTranspose2d, WidenedLinear,
-                                     concat_like, dense_like, dim_order, extra_parameter_names, extra_parameters,
-                                     widen_attention_block, widen_module)
+from geoprior_adapters.widen import (
+    GroupLayerNorm,
+    WidenedConv2d,
+    WidenedConvTranspose2d,
+    WidenedLinear,
+    concat_like,
+    dense_like,
+    dim_order,
+    extra_parameter_names,
+    extra_parameters,
+    widen_attention_block,
+    widen_module,
+)
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ import json
 import os
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import cv2
@@ -19,8 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from geoprior.config import InferenceDefaults
 from geoprior.cli import build_parser, default_checkpoint, main
+from geoprior.config import InferenceDefaults
 from geoprior.eval.runner import (
     evaluate_dataset,
     find_objects,
@@ -113,18 +112,19 @@ def test_parser_has_the_commands_and_the_shipped_demo_model_loads() -> None:
     assert all(torch.equal(a, b) for a, b in zip(library.state_dict().values(), model.state_dict().values()))
 
 
-def test_plugin_subcommand_is_registered(monkeypatch: pytest.MonkeyPatch) -> None:
-    plugin = types.ModuleType("geoprior.train.cli")
+def test_every_command_is_registered_directly() -> None:
+    """One module per command under geoprior.cli, each registered by build_parser (no plugin loader): the
+    parser has exactly these commands, and each runs its own module's function."""
+    import geoprior.cli
 
-    def register(subparsers) -> None:
-        p = subparsers.add_parser("train", help="plugin")
-        p.add_argument("--steps", type=int, default=1)
-        p.set_defaults(func=lambda args: 0 if args.steps == 3 else 5)
-
-    plugin.register = register
-    monkeypatch.setitem(sys.modules, "geoprior.train.cli", plugin)
-    assert main(["train", "--steps", "3"]) == 0
-    assert main(["train"]) == 5
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    assert set(commands) == {"predict", "eval", "convert", "info", "weights", "integrate", "render", "train",
+                             "ablation", "demo", "report"}
+    for name, sub in commands.items():
+        func = sub.get_default("func")
+        module = sys.modules[func.__module__]
+        assert module.__name__.startswith("geoprior.cli.") and module in geoprior.cli.COMMANDS, (name, module)
 
 
 def test_python_dash_m_runs(tmp_path: Path) -> None:
@@ -206,9 +206,10 @@ def test_predict_folder_of_objects_continues_after_a_failure(tmp_path: Path,
 
 def test_predict_requires_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                       monkeypatch: pytest.MonkeyPatch) -> None:
-    import geoprior.cli
+    import geoprior.models.pretrained
 
-    monkeypatch.setattr(geoprior.cli, "default_checkpoint", lambda: None)  # as in a build without the demo model
+    # as in a build without the demo model
+    monkeypatch.setattr(geoprior.models.pretrained, "default_checkpoint", lambda: None)
     obj = write_sphere_object(tmp_path / "sphere.data", num_images=3)
     status, _, stderr = run_cli(capsys, "predict", obj, "-o", tmp_path / "out", "--preset", "micro")
     assert status == 1 and "no checkpoint" in stderr and "--random-weights" in stderr
@@ -320,7 +321,7 @@ def test_failed_object_leaves_nothing_half_written(tmp_path: Path, capsys: pytes
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     """The last writer of an object folder fails: no OUT/<object>, no hidden partial folder; with --overwrite the
     previous result stays whole."""
-    import geoprior.cli as cli
+    import geoprior.cli.predict as cli
 
     obj = write_sphere_object(tmp_path / "in" / "sphere.data", num_images=3)
     out = tmp_path / "out"
@@ -348,7 +349,7 @@ def test_failed_object_leaves_nothing_half_written(tmp_path: Path, capsys: pytes
 def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The demo blob: the uncalibrated stage (which takes no lights) is the default; it brings the shipped model's
     error down, writes the albedo it recovered, and result.json says what ran and why."""
-    from geoprior.synthetic import render_blob, write_diligent
+    from geoprior.render.blob import render_blob, write_diligent
 
     folder = write_diligent(render_blob(size=48, num_lights=16, seed=1), tmp_path / "blobPNG")  # lights for Woodham
     maes, records = {}, {}

@@ -20,6 +20,7 @@ import torch.multiprocessing as mp
 from test_cli import FAST, run_cli, write_sphere_object
 
 import geoprior.cli
+import geoprior.cli.predict
 import geoprior.eval.runner
 from geoprior.distributed import Process, gather_all, setup_process, shard
 
@@ -64,7 +65,7 @@ def reads(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
             return reader(folder)
         return read
 
-    monkeypatch.setattr(geoprior.cli, "read_object", logged(geoprior.cli.read_object))
+    monkeypatch.setattr(geoprior.cli.predict, "read_object", logged(geoprior.cli.predict.read_object))
     monkeypatch.setattr(geoprior.eval.runner, "read_object", logged(geoprior.eval.runner.read_object))
 
     def take() -> list[str]:

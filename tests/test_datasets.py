@@ -1,4 +1,4 @@
-"""geoprior.io.datasets readers and the official preprocessing in geoprior.transforms (synthetic folders)."""
+"""geoprior.io.objects readers and the official preprocessing in geoprior.data.transforms (synthetic folders)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,14 @@ import cv2
 import numpy as np
 import pytest
 
+from geoprior.data.official import list_official_images, load_official
+from geoprior.data.transforms import (
+    crop_and_resize,
+    mask_bounding_crop,
+    max_normalise,
+    uncrop_normals,
+    working_size,
+)
 from geoprior.io import (
     PSObject,
     detect_format,
@@ -18,15 +26,6 @@ from geoprior.io import (
     read_object,
     read_ps_folder,
     write_normal_png,
-)
-from geoprior.transforms import (
-    crop_and_resize,
-    list_official_images,
-    load_official,
-    mask_bounding_crop,
-    max_normalise,
-    uncrop_normals,
-    working_size,
 )
 
 H, W = 40, 48
@@ -217,7 +216,7 @@ def test_image_folder_reads_the_ground_truth_it_knows(tmp_path: Path) -> None:
 
 
 def test_input_fingerprint_tells_same_named_folders_apart(tmp_path: Path) -> None:
-    from geoprior.io.datasets import input_fingerprint
+    from geoprior.io.objects import input_fingerprint
 
     a, b = tmp_path / "a" / "blob", tmp_path / "b" / "blob"
     for folder, value in ((a, 10), (b, 10)):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from geoprior.cli import main
-from geoprior.synthetic import render_blob
+from geoprior.render.blob import render_blob
 
 
 def test_blob_scene_is_deterministic_and_consistent():
@@ -42,8 +42,8 @@ def test_demo_writes_pictures_and_results(tmp_path):
     by_k = results["methods"]["geounips"]["by_k"]
     assert set(by_k) == {"K=16", "K=1"} and by_k["K=16"]["mae_deg"] == results["methods"]["geounips"]["mae_deg"]
     sidecar = json.loads((Path(results["checkpoint"]).with_suffix(".json")).read_text())
-    # K = 1 (one image, the prior's part): measured 11.67 deg (seed 0; 12.71 / 12.10 for seeds 1 / 2) at 48², about the K = 16 figure, as the
-    # network ignores most shading; band +-4 deg
+    # K = 1 (one image, the prior's part): measured 11.67 deg (seed 0; 12.71 / 12.10 for seeds 1 / 2) at 48²,
+    # about the K = 16 figure, as the network ignores most shading; band +-4 deg
     assert by_k["K=1"]["mae_deg"] == pytest.approx(11.67, abs=4.0)
     assert results["model"] == sidecar["what"]  # one line: what the model is
     assert cv2.imread(str(out / "geounips_k1_normal.png")) is not None

@@ -56,11 +56,12 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     capture = runs / "dual_prior_capture"  # the prior run's copy, continued from step 2 to 3 on four folders
     config = json.loads((capture / "config.json").read_text())
     assert config["steps"] == 3 and config["decay_every_epochs"] == 4 and len(config["data"]) == 4
-    assert (capture / "model_step2.safetensors").read_bytes() == (runs / "dual_prior" / "model.safetensors").read_bytes()
+    assert ((capture / "model_step2.safetensors").read_bytes()
+            == (runs / "dual_prior" / "model.safetensors").read_bytes())
     assert (capture / "model.safetensors").read_bytes() != (capture / "model_step2.safetensors").read_bytes()
     lights = [json.loads(p.read_text())["lights"] for p in (runs / "data").glob("*_cap_*/*/scene.json")]
-    assert len(lights) == 2 * 2 + 2 * 1 and {l["type"] for scene in lights for image in scene for l in image} <= {
-        "directional", "point"}
+    assert len(lights) == 2 * 2 + 2 * 1 and {
+        light["type"] for scene in lights for image in scene for light in image} <= {"directional", "point"}
     table = json.loads((runs / "table_capture.json").read_text())
     assert len(table["tests"]) == 3 and len(table["runs"]) == 4
     assert all(row["note"] == "final" for row in table["runs"].values())

@@ -22,7 +22,14 @@ import geoprior.train.loop as train_loop
 from geoprior import GeoUniPS
 from geoprior.decoder import split_into_chunks
 from geoprior.predict import Predictor
-from geoprior.train.loop import TrainConfig, TrainingStep, build_optimizer, build_scheduler, gather_targets, sample_pixels
+from geoprior.train.loop import (
+    TrainConfig,
+    TrainingStep,
+    build_optimizer,
+    build_scheduler,
+    gather_targets,
+    sample_pixels,
+)
 from geoprior.train.losses import normal_mse_loss
 
 CUDA = torch.device("cuda", 0)
@@ -60,7 +67,8 @@ class ReplayIndices:
     def record(self) -> None:
         for m in self.modules:
             fn = self.original[m]
-            self.monkeypatch.setattr(m, "masked_indices", lambda mask, fn=fn: self.calls.append(fn(mask)) or self.calls[-1])
+            self.monkeypatch.setattr(m, "masked_indices",
+                                     lambda mask, fn=fn: self.calls.append(fn(mask)) or self.calls[-1])
 
     def replay(self) -> None:
         def replayed(mask):

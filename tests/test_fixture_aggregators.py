@@ -3,10 +3,10 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
-from geoprior.checkpoint import filter_vggt_1b, load_strict
-
 from fixtures_util import aggregator_from_fixture, load_fixture, require_fixture, subtree
+
+from geoprior.branches.aggregator import filter_vggt_1b
+from geoprior.checkpoint import load_strict
 
 
 def _frames(folder, tag, H, W, S):

@@ -2,13 +2,13 @@
 import pytest
 import torch
 import torch.nn.functional as F
+from fixtures_util import assert_probe, load_fixture, subtree
 
 from geoprior import GeoUniPS, PixelDecoder
-from geoprior.checkpoint import filter_geounips_official, load_strict
-from geoprior.context import gaussian_kernel, smooth_glc, smoothing_kernel_size
+from geoprior.checkpoint import load_strict
 from geoprior.decoder import sample_glc
-
-from fixtures_util import assert_probe, load_fixture, subtree
+from geoprior.decoder.context import gaussian_kernel, smooth_glc, smoothing_kernel_size
+from geoprior.models.sidecar import filter_geounips_official
 
 DECODER_MODULES = ("glc_upsample_base", "glc_aggregation_base", "regressor_base", "glc_upsample",
                    "glc_aggregation", "regressor", "img_embedding")
@@ -37,7 +37,8 @@ def _check_decoder(decoder, glc_smoothed, obs, chunks, t, prefix, nout):
         e = decoder.img_embedding(o)
         up = decoder.glc_upsample(torch.cat((e, g), -1))
         agg = decoder.glc_aggregation(torch.cat((e, up), -1))
-        stages = {"glc_ids": g, "glc_upsample_base_out": up_b, "glc_aggregation_base_out": decoder.glc_aggregation_base(up_b),
+        stages = {"glc_ids": g, "glc_upsample_base_out": up_b,
+                  "glc_aggregation_base_out": decoder.glc_aggregation_base(up_b),
                   "img_embedding_out": e, "glc_upsample_out": up, "glc_aggregation_out": agg,
                   "regressor_in": torch.cat((agg, cat["base"][:16]), -1)}
         for name, value in stages.items():
@@ -76,7 +77,8 @@ def _tiny_model(t_geo, meta):
     load_strict(model, filter_geounips_official(sd), source="assembled geounips_tiny")
     assert sum(p.numel() for p in model.parameters()) == meta["weights"]["assembled_params"]
     c = meta["config"]
-    assert (model.config.encoder_resolution, model.config.glc_resolution) == (c["aggregator_input_resolution"], c["glc_resolution"])
+    assert ((model.config.encoder_resolution, model.config.glc_resolution)
+            == (c["aggregator_input_resolution"], c["glc_resolution"]))
     return model
 
 
@@ -118,7 +120,8 @@ def test_fixture_geounips_tiny(case):
     if f"{p}tokens/subset_idx" in t:
         idx = t[f"{p}tokens/subset_idx"]
         layers = {"geo": captured["geo_tok"], "light": captured["light_tok"]}
-        for name, used in (("geo", model.geometry.projector.layer_indices), ("light", model.light.projector.layer_indices)):
+        for name, used in (("geo", model.geometry.projector.layer_indices),
+                           ("light", model.light.projector.layer_indices)):
             for pos, layer in enumerate(used):
                 key = f"{p}tokens/{name}_layer{layer}_subset"
                 torch.testing.assert_close(layers[name][pos][:, :, idx], t[key], rtol=0, atol=1e-4, msg=key)

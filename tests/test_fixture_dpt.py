@@ -1,11 +1,10 @@
 """Fixture 4: one DPT head on given token lists (config read from the fixture's JSON)."""
 import pytest
 import torch
+from fixtures_util import assert_probe, load_fixture, subtree
 
 from geoprior import DPTHead
 from geoprior.checkpoint import load_strict
-
-from fixtures_util import assert_probe, load_fixture, subtree
 
 
 @pytest.mark.parametrize("case", ["sq", "ns"])

@@ -1,12 +1,11 @@
 """Fixture 7 (moge_tiny): MoGe-1 / MoGe-2 taps, head inputs and raw forward from files laid out like model.pt."""
 import pytest
 import torch
+from fixtures_util import assert_probe, subtree
+from moge_util import TINY_SIZES, fixture_file
 
 from geoprior import GeometryBranch, MoGeConfig
 from geoprior.baselines.moge import load_moge
-
-from fixtures_util import assert_probe, subtree
-from moge_util import TINY_SIZES, fixture_file
 
 ATOL = 1e-4  # README section 7: taps and ns tensors abs 1e-4; sq518 probes abs 5e-4
 

@@ -1,4 +1,4 @@
-"""Golden parity of geoprior.transforms.load_official with the official loader (shared fixture realdata_loader).
+"""Golden parity of geoprior.data.official.load_official with the official loader (shared fixture realdata_loader).
 
 Fixture layout and conventions: shared/fixtures/README.md section 6. Every configuration value comes from
 expected.json; reference tensors from expected.safetensors (official layout: I [1, 3, h, h, K], N [1, 3, H0, W0]).
@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from fixtures_util import require_fixture
 
-from geoprior.transforms import list_official_images, load_official
+from geoprior.data.official import list_official_images, load_official
 
-FIXTURE_DIR = require_fixture("realdata_loader/expected.json", "realdata_loader/expected.safetensors") / "realdata_loader"
+FIXTURE_DIR = (require_fixture("realdata_loader/expected.json", "realdata_loader/expected.safetensors")
+               / "realdata_loader")
 
 EXPECTED = json.loads((FIXTURE_DIR / "expected.json").read_text())
 LOADER_ARGS = EXPECTED["loader_args"]

@@ -2,12 +2,11 @@
 import numpy as np
 import pytest
 import torch
+from fixtures_util import assert_probe, load_fixture, require_fixture, subtree
+from test_fixture_aggregators import _frames
 
 from geoprior.baselines.vggt_depth import VGGT_DEPTH_TINY, VGGTDepth
 from geoprior.depth_normals import depth_to_normals
-
-from fixtures_util import assert_probe, load_fixture, require_fixture, subtree
-from test_fixture_aggregators import _frames
 
 
 def _K(f: float, H: int, W: int) -> torch.Tensor:
@@ -106,12 +105,14 @@ def test_fixture_vggt_depth_end_to_end_sq(fixture8, model_file):
     assert torch.equal(valid.sum((1, 2)), t["sq/normals/valid_count"])
     packed = np.packbits(valid.numpy().ravel())
     assert np.array_equal(packed, t["sq/normals/valid_packbits"].numpy().astype(np.uint8))
-    assert_probe(normals.permute(0, 3, 1, 2).float(), subtree(t, "sq/normals/normal/"), atol=1e-3)  # end to end: README abs 1e-3
+    # end to end: README abs 1e-3
+    assert_probe(normals.permute(0, 3, 1, 2).float(), subtree(t, "sq/normals/normal/"), atol=1e-3)
 
 
 def test_fixture_vggt_depth_heads_share_a_geounips_aggregator(fixture8, model_file):
     """GeoUniPS users: the geometry branch's own aggregator + VGGT's heads give the same depth as VGGT."""
-    from geoprior.checkpoint import filter_vggt_1b, load_strict
+    from geoprior.branches.aggregator import filter_vggt_1b
+    from geoprior.checkpoint import load_strict
 
     _, t = fixture8
     agg = VGGTDepth(VGGT_DEPTH_TINY).aggregator

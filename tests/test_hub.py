@@ -11,8 +11,14 @@ import torch
 
 from geoprior import GeometryBranch, GeoUniPS
 from geoprior.cli import main
-from geoprior.hub import (ChecksumMismatchError, WeightsNotFoundError, cached_path, parse_hub_spec, resolve_weights,
-                          sha256_of)
+from geoprior.hub import (
+    ChecksumMismatchError,
+    WeightsNotFoundError,
+    cached_path,
+    parse_hub_spec,
+    resolve_weights,
+    sha256_of,
+)
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
 OTHER = "89abcdef0123456789abcdef0123456789abcdef"

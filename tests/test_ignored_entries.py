@@ -11,7 +11,7 @@ import pytest
 from test_cli import FAST, run_cli, write_sphere_object
 
 from geoprior.eval.runner import find_objects
-from geoprior.io.datasets import read_object
+from geoprior.io.objects import read_object
 
 
 def _warnings(caplog: pytest.LogCaptureFixture) -> list[str]:

@@ -8,11 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from test_cli import FAST, run_cli, write_sphere_object
+from test_frames import SIZE, decode_exr, sphere_in
 
 from geoprior.io.images import read_normals
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
-from test_cli import FAST, run_cli, write_sphere_object
-from test_frames import SIZE, decode_exr, sphere_in
 
 ALBEDO = np.stack([*np.meshgrid(np.linspace(0.1, 0.9, SIZE), np.linspace(0.2, 1.0, SIZE)),
                    np.full((SIZE, SIZE), 0.5)], axis=2).astype(np.float32)

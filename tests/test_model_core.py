@@ -9,7 +9,7 @@ import pytest
 import torch
 from fixtures_util import shared_file_missing
 
-from geoprior import CheckpointError, GeoUniPS, GeometryBranch, LightBranch, get_config, list_presets
+from geoprior import CheckpointError, GeometryBranch, GeoUniPS, LightBranch, get_config, list_presets
 from geoprior.config import DecoderConfig
 from geoprior.decoder import split_into_chunks
 
@@ -81,11 +81,14 @@ def test_from_pretrained_roundtrip_official_and_safetensors(micro, tmp_path):
 def test_from_pretrained_fails_loudly(micro, tmp_path):
     sd = {"module." + k: v for k, v in micro.state_dict().items()}
     cases = {}
-    missing = dict(sd); missing.pop("module.regressor.prediction_normal.regression.2.bias")
+    missing = dict(sd)
+    missing.pop("module.regressor.prediction_normal.regression.2.bias")
     cases["missing"] = (missing, "regressor.prediction_normal.regression.2.bias")
-    extra = dict(sd); extra["module.extra.weight"] = torch.zeros(1)
+    extra = dict(sd)
+    extra["module.extra.weight"] = torch.zeros(1)
     cases["unexpected"] = (extra, "extra.weight")
-    shaped = dict(sd); shaped["module.img_embedding.0.weight"] = torch.zeros(5, 3)
+    shaped = dict(sd)
+    shaped["module.img_embedding.0.weight"] = torch.zeros(5, 3)
     cases["mis-shaped"] = (shaped, "img_embedding.0.weight")
     for title, (state, key) in cases.items():
         torch.save(state, tmp_path / f"{title}.pt")
@@ -269,9 +272,9 @@ def test_bfloat16_close_to_float32(micro):
 def test_branches_from_preset():
     with torch.device("meta"):
         g = GeometryBranch.from_preset("paper")
-        l = LightBranch.from_preset("paper")
+        light = LightBranch.from_preset("paper")
     assert sum(p.numel() for p in g.backbone.parameters()) == 909_112_320
     assert sum(p.numel() for p in g.projector.parameters()) == 22_834_048
-    assert sum(p.numel() for p in l.backbone.parameters()) == 302_978_048
+    assert sum(p.numel() for p in light.backbone.parameters()) == 302_978_048
     with pytest.raises(ValueError, match="no light branch"):
         LightBranch.from_preset("geometry_only")

@@ -7,15 +7,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from fixtures_util import shared_file_missing
+from moge_util import write_moge_file
 
 from geoprior import CheckpointError, GeometryBranch, GeoUniPS, MoGeBackbone, MoGeConfig, TokenBackbone
 from geoprior.baselines.moge import MoGe1, MoGe2, load_moge
 from geoprior.branches.aggregator import standardize
 from geoprior.branches.moge import default_moge_layers, moge_variant
 from geoprior.train import load_init
-
-from fixtures_util import shared_file_missing
-from moge_util import write_moge_file
 
 SPEC = Path(os.environ.get("GEOPRIOR_SPEC", Path(__file__).resolve().parents[1].parent / "shared" / "spec")) \
     / "moge_state_dict_keys.txt"

@@ -9,7 +9,7 @@ from geoprior import GeoUniPS
 from geoprior.cli import DEMO_WEIGHTS, build_parser
 from geoprior.precision import PrecisionPolicy, default_precision, resolve_precision
 from geoprior.predict import Predictor
-from geoprior.synthetic import render_blob
+from geoprior.render.blob import render_blob
 from geoprior.train.loop import TrainConfig, build_model
 
 

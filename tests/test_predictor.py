@@ -15,10 +15,10 @@ import torch
 from test_cli import sphere_normals, write_sphere_object
 from torch import Tensor, nn
 
+from geoprior.data.official import list_official_images, load_official
 from geoprior.io.images import read_image_native, read_mask
 from geoprior.models import GeoUniPS
 from geoprior.predict import Predictor, prepare_images, select_images, working_size
-from geoprior.transforms import list_official_images, load_official
 
 
 class PixelNet(nn.Module):

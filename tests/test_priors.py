@@ -7,12 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_cli import run_cli, sphere_normals, write_sphere_object
+from test_moge_backbone import SMALL, _random_file
 
 from geoprior.baselines.vggt_depth import VGGT_DEPTH_TINY, VGGTDepth
 from geoprior.frames import opencv_to_diligent
-
-from test_cli import run_cli, sphere_normals, write_sphere_object
-from test_moge_backbone import SMALL, _random_file
 
 
 def _expected_mae(direction: np.ndarray) -> float:
@@ -53,7 +52,8 @@ def test_eval_vggt_depth_cli(tmp_path, capsys):
     report = tmp_path / "r.json"
     for extra in ((), ("--focal", "300")):
         status, out, err = run_cli(capsys, "eval", root, "--method", "vggt-depth", "--vggt", vggt,
-                                   "--vggt-config", "tiny", "--k", "2", "--prior-resolution", "112", "--json", report, "--overwrite", *extra)
+                                   "--vggt-config", "tiny", "--k", "2", "--prior-resolution", "112", "--json", report,
+                                   "--overwrite", *extra)
         assert status == 0, err
         summary = json.loads(report.read_text())
         # a plane facing the camera is n = (0, 0, 1) in the DiLiGenT frame

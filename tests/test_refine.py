@@ -3,10 +3,10 @@ from the highlights or the diffuse maxima."""
 import numpy as np
 
 from geoprior.eval import mean_angular_error
-from geoprior.refine import MIN_REFINE_IMAGES, refine_with_shading
+from geoprior.render.blob import render_blob
 from geoprior.shading import MIN_IMAGES, uncalibrated_ps
 from geoprior.shading.factor import unit
-from geoprior.synthetic import render_blob
+from geoprior.shading.refine import MIN_REFINE_IMAGES, refine_with_shading
 
 
 def _noisy(normals, mask, degrees, seed=0, flatten=1.0):

@@ -10,8 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-mi = pytest.importorskip("mitsuba", reason="mitsuba is not installed (pip install mitsuba); render tests skipped")
+# Bare importorskip (the module object is not needed): ruff exempts it from E402, so the imports below may follow.
+pytest.importorskip("mitsuba", reason="mitsuba is not installed (pip install mitsuba); render tests skipped")
 
+from geoprior.cli import main as cli_main
 from geoprior.io import read_ps_folder
 from geoprior.io.images import read_normal_map
 from geoprior.render import (
@@ -31,7 +33,6 @@ from geoprior.render import (
     scene_rng,
     write_scene,
 )
-from geoprior.render.cli import main as cli_main
 from geoprior.render.shapes import PROCEDURAL_SHAPES
 from geoprior.render.writer import parse_shard, shard_indices
 

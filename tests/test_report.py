@@ -15,9 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from geoprior.report import build_report
 from test_cli import FAST, run_cli, write_sphere_object
+
+from geoprior.eval.report import build_report
 
 pytest.importorskip("scipy", reason="predict --surface needs scipy")
 

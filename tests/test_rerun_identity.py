@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from geoprior import cli
-from geoprior.cli import setting_differences
 from test_cli import FAST, run_cli, write_sphere_object
+
+import geoprior.cli.eval
+import geoprior.cli.predict as cli
+from geoprior.cli import setting_differences
 
 RANDOM = ["--random-weights", *FAST]
 
@@ -149,7 +150,7 @@ def test_surface_options_are_checked_before_the_first_object(flags: list[str], m
 
 
 def test_a_failing_surface_keeps_the_normals(tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch) -> None:
-    from geoprior.surface import cli as surface_cli
+    from geoprior.cli import integrate as surface_cli
     from geoprior.surface.linear import ConvergenceError
 
     def fails(*args, **kwargs):
@@ -189,7 +190,7 @@ def test_eval_json_into_a_missing_folder_fails_before_evaluating(tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     write_sphere_object(tmp_path / "data" / "blob", num_images=4, size=(24, 24))
     ran: list[str] = []
-    monkeypatch.setattr(cli, "_start_processes", lambda args: ran.append("started"))
+    monkeypatch.setattr(geoprior.cli.eval, "start_processes", lambda args: ran.append("started"))
     status, _, stderr = run_cli(capsys, "eval", tmp_path / "data", "--method", "woodham", "--json",
                                 tmp_path / "nodir" / "out.json")
     assert status == 1 and "nodir" in stderr and "does not exist" in stderr and ran == []

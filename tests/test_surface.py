@@ -13,6 +13,8 @@ import pytest
 
 pytest.importorskip("scipy", reason="geoprior.surface needs scipy (pip install 'geoprior[surface]')")
 
+from test_cli import FAST, run_cli, write_sphere_object
+
 from geoprior.frames import convert_frame, convert_normals
 from geoprior.io.images import write_normal_png
 from geoprior.predict import Prediction
@@ -24,7 +26,6 @@ from geoprior.surface import (
     read_intrinsics,
 )
 from geoprior.surface.analytic import AnalyticSurface, hemisphere, perspective_sphere, plane_with_box, revolution
-from test_cli import FAST, run_cli, write_sphere_object
 
 # ----------------------------------------------------------------------------------------------- helpers
 

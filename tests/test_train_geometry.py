@@ -17,7 +17,7 @@ from geoprior.checkpoint import read_state_dict
 from geoprior.models import GeoUniPS
 from geoprior.train import GeometryPretrainer, TrainConfig, get_task, list_tasks, train
 from geoprior.train.ablation import evaluate_runs, format_table, load_run
-from geoprior.train.cli import config_from_args, register
+from geoprior.cli.train import config_from_args, register
 from geoprior.train.geometry import affine_invariant_depth_loss, backbone_state
 
 
@@ -290,7 +290,7 @@ def test_geometry_task_trains_under_ddp(data_root: Path, tmp_path: Path) -> None
 
 
 def test_ablation_scores_a_soft_mask_only_where_the_gt_exists() -> None:
-    from geoprior.io.datasets import PSObject
+    from geoprior.io.objects import PSObject
     from geoprior.train.ablation import _object_with_gt_mask
 
     gt = np.zeros((8, 8, 3), np.float32)
@@ -308,7 +308,7 @@ def test_ablation_scores_a_soft_mask_only_where_the_gt_exists() -> None:
 def test_ablation_has_a_calibrated_least_squares_row(tmp_path: Path) -> None:
     from geoprior.eval import mean_angular_error, woodham
     from geoprior.io import read_object, write_normal_png
-    from geoprior.synthetic import render_blob, write_diligent
+    from geoprior.render.blob import render_blob, write_diligent
 
     scene = render_blob(size=32, num_lights=8, seed=3)
     write_diligent(scene, tmp_path / "lit" / "blobPNG")

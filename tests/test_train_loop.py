@@ -29,7 +29,7 @@ from geoprior.train import (
     sample_pixels,
     train,
 )
-from geoprior.train.cli import config_from_args, register
+from geoprior.cli.train import config_from_args, register
 
 
 @contextlib.contextmanager

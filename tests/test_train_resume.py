@@ -28,7 +28,7 @@ from torch.multiprocessing.spawn import ProcessExitedException
 
 import geoprior
 from geoprior.train import TrainConfig, loop, train
-from geoprior.train.cli import config_from_args, register
+from geoprior.cli.train import config_from_args, register
 
 STEPS = 6
 
@@ -61,7 +61,7 @@ def test_sigkill_then_resume_reproduces_the_loss_curve(tmp_path: Path) -> None:
     reference, interrupted = tmp_path / "reference", tmp_path / "interrupted"
     _train_here(_arguments(data, reference))
 
-    command = [sys.executable, "-m", "geoprior.train.cli", *_arguments(data, interrupted)]
+    command = [sys.executable, "-m", "geoprior", *_arguments(data, interrupted)]
     proc = subprocess.Popen(command, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     checkpoint = interrupted / "checkpoints" / "last.pt"
     deadline = time.monotonic() + 240

@@ -6,12 +6,12 @@ import pytest
 
 from geoprior.eval import mean_angular_error
 from geoprior.eval.runner import run_object
-from geoprior.io.datasets import PSObject
+from geoprior.io.objects import PSObject
+from geoprior.render.blob import render_blob
 from geoprior.shading import MIN_IMAGES, MIN_PIXELS, THRESHOLDS, uncalibrated_ps
 from geoprior.shading.factor import factorise, intensity_matrix, unit
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.shading.ldr import ldr_depth_scale
-from geoprior.synthetic import render_blob
 
 
 def _noisy(normals, mask, degrees, seed=0, flatten=1.0):

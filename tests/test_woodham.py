@@ -93,7 +93,7 @@ def test_diligent_folder_without_light_files_keeps_its_ground_truth(diligent_obj
     folder = diligent_object["folder"]
     (folder / "light_directions.txt").unlink()
     (folder / "light_intensities.txt").unlink()
-    with caplog.at_level("INFO", logger="geoprior.io.datasets"):
+    with caplog.at_level("INFO", logger="geoprior.io.objects"):
         obj = read_object(folder)
     assert obj.meta["format"] == "diligent"
     assert obj.light_dirs is None and obj.light_intensities is None

@@ -22,13 +22,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..context import smooth_glc, smoothing_kernel_size
 from ..decoder import GLCAggregation, GLCUpsample, gather_pixels, masked_indices, sample_glc, split_into_chunks
+from ..decoder.context import smooth_glc, smoothing_kernel_size
 from ..layers import CommunicationBlock
 
 __all__ = ["SDMUniPSNet", "ConvNeXt", "UPerHead", "divide_polyphase", "merge_polyphase", "filter_sdm_unips"]
 
-_SENTINELS = ("image_encoder.backbone.backbone.0.downsample_layers.0.0.weight", "glc_upsample.comm.enc.0.mab.fc_q.weight")
+_SENTINELS = ("image_encoder.backbone.backbone.0.downsample_layers.0.0.weight",
+              "glc_upsample.comm.enc.0.mab.fc_q.weight")
 
 
 def _scalar(x: Tensor | int) -> int:
@@ -96,7 +97,8 @@ class ConvNeXt(nn.Module):
         self.downsample_layers = nn.ModuleList([nn.Sequential(nn.Conv2d(in_chans, dims[0], 4, stride=4, **f),
                                                               LayerNorm2d(dims[0], eps=1e-6, **f))])
         for a, b in zip(dims[:-1], dims[1:]):
-            self.downsample_layers.append(nn.Sequential(LayerNorm2d(a, eps=1e-6, **f), nn.Conv2d(a, b, 2, stride=2, **f)))
+            self.downsample_layers.append(nn.Sequential(LayerNorm2d(a, eps=1e-6, **f),
+                                                        nn.Conv2d(a, b, 2, stride=2, **f)))
         self.stages = nn.ModuleList(nn.Sequential(*(ConvNeXtBlock(d, **f) for _ in range(n)))
                                     for d, n in zip(dims, depths))
         for i, d in enumerate(dims):
@@ -302,11 +304,13 @@ class SDMUniPSNet(nn.Module):
         x = torch.cat((o, self.glc_upsample(x)), dim=2)
         return self.regressor(self.glc_aggregation(x), len(ids))
 
-    def forward(self, I: Tensor, M: Tensor, nImgArray, decoder_resolution, canonical_resolution, *,
+    # I, M, nImgArray: upstream SDM-UniPS's argument names (callers may pass them by keyword)
+    def forward(self, I: Tensor, M: Tensor, nImgArray, decoder_resolution, canonical_resolution, *,  # noqa: E741
                 generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         B, C, H, W, Nmax = I.shape
         if C != 3 or M.shape != (B, 1, H, W):
-            raise ValueError(f"expected I [B, 3, H, W, Nmax] and M [B, 1, H, W], got {tuple(I.shape)} and {tuple(M.shape)}")
+            raise ValueError(f"expected I [B, 3, H, W, Nmax] and M [B, 1, H, W], "
+                             f"got {tuple(I.shape)} and {tuple(M.shape)}")
         dec, canon = _scalar(decoder_resolution), _scalar(canonical_resolution)
         counts = [int(n) for n in torch.as_tensor(nImgArray).flatten().tolist()]
         # The valid (stack, image) pairs as host-side indices: no boolean indexing (a device sync, and a
@@ -340,7 +344,8 @@ class SDMUniPSNet(nn.Module):
 
 
 def filter_sdm_unips(state_dict: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Official SDM-UniPS checkpoint (DataParallel ``module.`` keys, optionally wrapped) -> :class:`SDMUniPSNet` keys."""
+    """Official SDM-UniPS checkpoint (DataParallel ``module.`` keys, optionally wrapped)
+    -> :class:`SDMUniPSNet` keys."""
     from ..checkpoint import CheckpointError, strip_prefix
 
     for wrapper in ("state_dict", "model"):

@@ -3,16 +3,17 @@ second attention (``global`` across all images' tokens, or ``light`` across the 
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Literal
 
 import torch
 from torch import Tensor, nn
 
+from ..checkpoint import CheckpointError, strip_prefix
 from ..layers import AxisAttentionBlock, ConvPatchEmbed, RotaryPositionEmbedding2D, patch_positions
 from .dinov2 import DinoV2
 
-__all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD", "standardize"]
+__all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD", "filter_vggt_1b", "standardize"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -136,3 +137,12 @@ class Aggregator(nn.Module):
             if i in wanted:
                 keep[i] = torch.cat((frame_out, tokens), dim=-1)
         return [keep[i] for i in wanted]
+
+
+def filter_vggt_1b(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Meta's VGGT-1B ``model.pt`` -> aggregator keys (prefix ``aggregator.`` removed, heads dropped)."""
+    sd = strip_prefix(state_dict)
+    if "aggregator.camera_token" not in sd:
+        raise CheckpointError("not a VGGT checkpoint: key 'aggregator.camera_token' is missing")
+    return {k[len("aggregator."):]: v for k, v in sd.items() if k.startswith("aggregator.")}
+

@@ -8,11 +8,14 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from ..checkpoint import load_strict, parameters_on_meta, read_state_dict
 from ..config import BranchConfig, DPTConfig, MoGeConfig
-from ..presets import get_config
 from ..hub import resolve_weights
+from ..presets import get_config
+from .aggregator import filter_vggt_1b
 from .base import FeatureBranch, build_backbone, build_dpt
 from .dpt import DPTHead
+from .moge import default_moge_layers, filter_moge_backbone, moge_encoder_config, moge_variant, read_moge_file
 
 __all__ = ["GeometryBranch"]
 
@@ -84,8 +87,6 @@ class GeometryBranch(FeatureBranch):
         another Hub repo id, see :func:`geoprior.hub.resolve_weights`. The backbone is built on the meta
         device and takes the file's tensors (one copy; ``dtype`` converts them one at a time).
         """
-        from ..checkpoint import filter_vggt_1b, load_strict, parameters_on_meta, read_state_dict
-
         path = resolve_weights(name_or_path, filename=filename, revision=revision, sha256=sha256)
         cfg = cls._preset_config(preset, frame_only)
         with parameters_on_meta():
@@ -110,9 +111,6 @@ class GeometryBranch(FeatureBranch):
         the paper's, with ``layer_indices`` replaced by ``layers``). The projector keeps fresh weights.
         ``name_or_path``: a file, a folder or a Hub repo id, see :func:`geoprior.hub.resolve_weights`.
         """
-        from ..checkpoint import filter_moge_backbone, load_strict, moge_encoder_config, read_moge_file
-        from .moge import default_moge_layers, moge_variant
-
         path = resolve_weights(name_or_path)
         model_config, state_dict = read_moge_file(path)
         if isinstance(encoder, str):

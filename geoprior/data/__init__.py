@@ -1,6 +1,6 @@
 """Training data: scene-folder datasets (PS-Wild, PS-Mix, PS-Perp), seeded batching and augmentations."""
 from .augment import Dihedral, choose_images, normalise_intensity, pick_normalisation, random_channel_order
-from .datasets import (
+from .scenes import (
     LAYOUTS,
     MAP_CHANNELS,
     PSMixDataset,

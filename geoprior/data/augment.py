@@ -17,7 +17,7 @@ from typing import Literal
 
 import numpy as np
 
-from geoprior.transforms import max_normalise
+from geoprior.data.transforms import max_normalise
 
 __all__ = [
     "Dihedral", "Normalisation", "choose_images", "normalise_intensity", "pick_normalisation", "random_channel_order",
@@ -87,7 +87,7 @@ def choose_images(num_available: int, num_images: int, rng: np.random.Generator)
 def normalise_intensity(images: np.ndarray, mask: np.ndarray, mode: Literal["max", "mean"] = "max") -> np.ndarray:
     """Per-image scaling by a statistic of the per-pixel RGB mean over the mask, applied to every pixel.
 
-    ``"max"``: the official inference rule (:func:`geoprior.transforms.max_normalise`); ``"mean"``: divide by the
+    ``"max"``: the official inference rule (:func:`geoprior.data.transforms.max_normalise`); ``"mean"``: divide by the
     mean instead (PS-Wild's training loader). images [K, H, W, 3] float32, mask [H, W] bool -> [K, H, W, 3].
     """
     if mode == "max":

@@ -17,7 +17,7 @@ from torch import nn
 
 from geoprior.depth_normals import point_map_normals
 from geoprior.frames import opencv_to_diligent
-from geoprior.predict import uncrop_prediction, prepare_images
+from geoprior.predict import prepare_images, uncrop_prediction
 
 __all__ = ["PriorBaseline", "PriorResult"]
 

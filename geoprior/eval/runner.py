@@ -20,8 +20,8 @@ import numpy as np
 
 from geoprior.eval.metrics import angular_error_map, gt_valid_mask, mean_angular_error
 from geoprior.eval.woodham import woodham
-from geoprior.io.datasets import PSObject, read_object
 from geoprior.io.images import IMAGE_EXTENSIONS
+from geoprior.io.objects import PSObject, read_object
 from geoprior.predict import Prediction, Predictor, select_images
 from geoprior.shading import UncalibratedResult, uncalibrated_ps
 

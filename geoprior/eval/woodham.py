@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from geoprior.io.datasets import PSObject
 from geoprior.io.images import RGB2GRAY_WEIGHTS
+from geoprior.io.objects import PSObject
 
 __all__ = ["RGB2GRAY_WEIGHTS", "woodham", "woodham_object"]
 

@@ -1,14 +1,5 @@
 """Reading photometric-stereo data and writing normal maps (numpy in, numpy out; no torch)."""
 
-from geoprior.io.datasets import (
-    PSObject,
-    detect_format,
-    read_diligent,
-    read_image_folder,
-    read_luces,
-    read_object,
-    read_ps_folder,
-)
 from geoprior.io.images import (
     IMAGE_EXTENSIONS,
     ImageData,
@@ -31,6 +22,15 @@ from geoprior.io.images import (
     write_tiled_preview,
 )
 from geoprior.io.layouts import LAYOUTS, write_layout
+from geoprior.io.objects import (
+    PSObject,
+    detect_format,
+    read_diligent,
+    read_image_folder,
+    read_luces,
+    read_object,
+    read_ps_folder,
+)
 
 __all__ = [
     "IMAGE_EXTENSIONS",

@@ -45,7 +45,8 @@ class RotaryPositionEmbedding2D(nn.Module):
         return f"frequency={self.frequency:g}"
 
 
-def patch_positions(batch: int, grid_h: int, grid_w: int, num_special: int, device: torch.device | None = None) -> Tensor:
+def patch_positions(batch: int, grid_h: int, grid_w: int, num_special: int,
+                    device: torch.device | None = None) -> Tensor:
     """Integer positions of special + patch tokens, [batch, num_special + grid_h * grid_w, 2] as (row, col).
 
     Patches get (y + 1, x + 1) in row-major order; the special tokens get (0, 0), i.e. no rotation.

@@ -129,7 +129,10 @@ class CommunicationBlock(nn.Module):
 
 
 class AggregationBlock(nn.Module):
-    """``enc`` (1 + num_enc_sab SABs) then ``dec`` (PMA, FFN 512). Shapes: [B, N, dim_in] -> [B, num_outputs*dim_hidden]."""
+    """``enc`` (1 + num_enc_sab SABs) then ``dec`` (PMA, FFN 512).
+
+    Shapes: [B, N, dim_in] -> [B, num_outputs*dim_hidden].
+    """
 
     def __init__(self, dim_in: int, dim_hidden: int, *, num_enc_sab: int = 2, num_outputs: int = 1,
                  num_heads: int = 8, ln: bool = True, dim_feedforward: int = 1024, pma_feedforward: int = 512,

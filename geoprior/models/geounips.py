@@ -12,11 +12,11 @@ from torch import Tensor, nn
 from ..branches import GeometryBranch, LightBranch
 from ..checkpoint import CheckpointError, check_state_dict, load_strict
 from ..config import GeoUniPSConfig, InferenceDefaults
-from ..context import build_glc, smooth_glc, smoothing_kernel_size
+from ..decoder.context import build_glc, smooth_glc, smoothing_kernel_size
 from ..decoder import PixelDecoder
 from ..precision import PrecisionLike, PrecisionPolicy, at_least_float32
 from ..presets import get_config, list_presets
-from .pretrained import Problems, closest_preset, problem_summary, read_geounips_state_dict, read_sidecar
+from .sidecar import Problems, closest_preset, problem_summary, read_geounips_state_dict, read_sidecar
 
 __all__ = ["GeoUniPS", "encoder_input", "infer_preset", "match_presets"]
 

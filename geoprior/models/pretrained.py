@@ -1,73 +1,72 @@
-"""What a checkpoint says about itself: its preset (inferred from keys and shapes) and its sidecar settings.
+"""Loading a model to predict with: the demo weights shipped in the package, a checkpoint, or seeded random weights.
 
-The library and the CLI share these, so ``GeoUniPS.from_pretrained(path)`` + ``Predictor(model)`` behave as
-``geoprior predict --checkpoint path`` does. The sidecar is ``<checkpoint stem>.json`` next to the weights, e.g.
-``{"preset": "micro", "inference": {"max_res": 64, "tile_size": 64}}`` (the shipped demo model was trained at 64²).
+:func:`load_model` is what ``geoprior predict`` / ``eval`` / ``demo`` run; it raises
+:class:`~geoprior.errors.UsageError` for a bad request, which the command line prints in one line. What a
+checkpoint says about itself (its preset, its sidecar) is :mod:`geoprior.models.sidecar`, re-exported here.
 """
 from __future__ import annotations
 
-import json
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from ..checkpoint import CheckpointError, filter_geounips_official, filter_vggt_1b, read_state_dict
-from ..config import InferenceDefaults
+from ..errors import UsageError
+from ..hub import resolve_weights
+from ..presets import list_presets
+from .geounips import GeoUniPS
+from .sidecar import (
+    InferenceDefaults,
+    Problems,
+    closest_preset,
+    problem_summary,
+    read_geounips_state_dict,
+    read_sidecar,
+)
 
-__all__ = ["InferenceDefaults", "Problems", "closest_preset", "problem_summary", "read_geounips_state_dict",
-           "read_sidecar"]
-
-Problems = dict[str, tuple[list[str], list[str], list[str]]]
+__all__ = ["DEMO_WEIGHTS", "InferenceDefaults", "Problems", "closest_preset", "default_checkpoint", "load_model",
+           "problem_summary", "read_geounips_state_dict", "read_sidecar"]
 
 _logger = logging.getLogger(__name__)
 
-
-def read_sidecar(checkpoint: str | Path | None) -> dict[str, Any]:
-    """The JSON sidecar ``<stem>.json`` of a checkpoint, or {} when there is none. A malformed one raises
-    ValueError naming the file."""
-    if checkpoint is None:
-        return {}
-    path = Path(checkpoint).with_suffix(".json")
-    if not path.is_file():
-        return {}
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: unreadable checkpoint sidecar ({err})") from err
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: the checkpoint sidecar must hold a JSON object")
-    return data
+DEMO_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "demo.safetensors"
 
 
-def problem_summary(name: str, problem: tuple[list[str], list[str], list[str]]) -> str:
-    """One line of counts for a preset's mismatch, then up to five keys of each kind."""
-    missing, unexpected, mismatched = problem
-    lines = [f"{name}: {len(missing)} missing, {len(unexpected)} unexpected, {len(mismatched)} mis-shaped"]
-    for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", mismatched)):
-        if items:
-            more = f" ... and {len(items) - 5} more" if len(items) > 5 else ""
-            lines.append(f"    {title}: {', '.join(items[:5])}{more}")
-    return "\n".join(lines)
+def default_checkpoint() -> Path | None:
+    """The checkpoint used when ``--checkpoint`` is not given: the small demo model shipped in the package
+    (``geoprior/weights/demo.safetensors``; trained on our synthetic scenes, see docs/demo_model.md), if present."""
+    return DEMO_WEIGHTS if DEMO_WEIGHTS.is_file() else None
 
 
-def closest_preset(problems: Problems) -> str:
-    return min(problems, key=lambda n: sum(len(p) for p in problems[n]))
+def load_model(checkpoint: str | Path | None, preset: str | None = None, *, random_weights: bool = False,
+               seed: int = 0) -> tuple[GeoUniPS, dict[str, Any]]:
+    """The model for predict/eval and a description of where its weights came from.
 
+    ``checkpoint`` (or :func:`default_checkpoint`) is loaded strictly; ``preset`` None: the preset is inferred
+    from the checkpoint's keys and shapes. Without a checkpoint, fresh random weights (seeded, without touching
+    the global RNG) only if ``random_weights``; otherwise a :class:`UsageError` says what to pass.
+    """
+    if preset is not None and preset not in list_presets():
+        raise UsageError(f"unknown preset {preset!r}; known: {', '.join(list_presets())}")
+    if checkpoint is not None and random_weights:
+        raise UsageError("--random-weights and --checkpoint exclude each other")
+    path = resolve_weights(checkpoint) if checkpoint is not None else (None if random_weights else default_checkpoint())
+    if path is not None:
+        model = GeoUniPS.from_pretrained(path, config=preset or "auto")
+        _logger.info("loaded %s as preset %s", path, model.preset)
+        return model, {"checkpoint": str(path), "preset": model.preset, "random_weights": False}
+    if not random_weights:
+        raise UsageError("no checkpoint: pass --checkpoint PATH (official ckpt.pytmodel or a .safetensors from "
+                         "'geoprior convert'), or --random-weights --preset NAME for a smoke test")
+    name = preset or "paper"
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = GeoUniPS.from_preset(name)
+    message = (f"WARNING: using RANDOM weights (preset {name!r}); the normals are meaningless. "
+               "Pass --checkpoint for real results.")
+    _logger.info(message)
+    print("!" * 80 + "\n" + message + "\n" + "!" * 80, file=sys.stderr)
+    return model.eval(), {"checkpoint": None, "preset": name, "random_weights": True}
 
-
-
-def read_geounips_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
-    """A GeoUniPS state dict (official names, ``module.`` removed) from an official ``ckpt.pytmodel`` or our
-    ``.safetensors``; a VGGT-1B checkpoint is named as such (it holds only the geometry prior)."""
-    sd = read_state_dict(path)
-    try:
-        return filter_geounips_official(sd)
-    except CheckpointError as err:
-        try:
-            filter_vggt_1b(sd)
-        except CheckpointError:
-            raise CheckpointError(f"{path}: {err}") from None
-        raise CheckpointError(f"{path}: this is a VGGT-1B checkpoint (geometry prior only), not a GeoUniPS "
-                              "checkpoint; load it with GeometryBranch.from_vggt") from None

@@ -111,7 +111,8 @@ def environment_image(seed: int, height: int = 64) -> np.ndarray:
     dirs = np.stack([np.sin(t) * np.sin(p), np.cos(t), -np.sin(t) * np.cos(p)], -1)
     zenith, horizon, ground = (np.asarray(_light_colour(rng, 0.4)) * rng.uniform(0.2, 1.0) for _ in range(3))
     up = dirs[..., 1:2]
-    sky = np.where(up > 0, horizon + (zenith - horizon) * up, horizon + (ground * 0.5 - horizon) * np.sqrt(np.clip(-up, 0, None)))
+    sky = np.where(up > 0, horizon + (zenith - horizon) * up,
+                   horizon + (ground * 0.5 - horizon) * np.sqrt(np.clip(-up, 0, None)))
     solid_angle = (np.sin(t) * (np.pi / H) * (2 * np.pi / W))[..., None]
     image = sky / np.sum(sky * solid_angle) * 4 * np.pi  # mean (over the sphere) 1
     for _ in range(int(rng.integers(1, 5))):

@@ -257,8 +257,8 @@ def sample_scene(rng: np.random.Generator, config: RenderConfig) -> SceneSpec:
                              hdris=list(config.hdris) or None, modes=config.lighting)
     seeds = tuple(int(s) for s in rng.integers(2**31, size=config.num_images))
     meta = {"sensor": sample_sensor(rng).to_json()} if config.sensor else {}  # drawn last: other draws unchanged
-    return SceneSpec(camera, tuple(objects), tuple(tuple(l) for l in lights), config.spp, config.max_depth, seeds,
-                     tessellation=tessellation_for(config.size), meta=meta)
+    return SceneSpec(camera, tuple(objects), tuple(tuple(light) for light in lights), config.spp, config.max_depth,
+                     seeds, tessellation=tessellation_for(config.size), meta=meta)
 
 
 def tessellation_for(size: int) -> int:
@@ -289,8 +289,9 @@ def _mitsuba_mesh(mesh: TriMesh, name: str, bsdf: dict[str, Any]) -> Any:
     out = mi.Mesh(name, len(mesh.vertices), len(mesh.faces), props=props, has_vertex_normals=True,
                   has_vertex_texcoords=True)
     params = mi.traverse(out)
-    for key, values, dtype in (("vertex_positions", mesh.vertices, np.float32), ("vertex_normals", mesh.normals,
-                               np.float32), ("vertex_texcoords", mesh.uvs, np.float32), ("faces", mesh.faces, np.uint32)):
+    for key, values, dtype in (("vertex_positions", mesh.vertices, np.float32),
+                               ("vertex_normals", mesh.normals, np.float32),
+                               ("vertex_texcoords", mesh.uvs, np.float32), ("faces", mesh.faces, np.uint32)):
         # Same array type as the variant stores (scalar DynamicBuffer or JIT array), built from flat numpy data.
         params[key] = type(params[key])(np.ascontiguousarray(values, dtype=dtype).ravel())
     params.update()

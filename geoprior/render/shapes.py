@@ -246,7 +246,8 @@ def load_mesh(path: str | Path) -> TriMesh:
     params = mi.traverse(shape)
     vertices = np.array(params["vertex_positions"], dtype=np.float32).reshape(-1, 3)
     faces = np.array(params["faces"], dtype=np.int64).reshape(-1, 3)
-    uvs = np.array(params["vertex_texcoords"], dtype=np.float32).reshape(-1, 2) if "vertex_texcoords" in params else None
+    uvs = (np.array(params["vertex_texcoords"], dtype=np.float32).reshape(-1, 2)
+           if "vertex_texcoords" in params else None)
     if uvs is not None and uvs.shape[0] != vertices.shape[0]:
         uvs = None
     v = vertices.astype(np.float64)

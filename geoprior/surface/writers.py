@@ -154,7 +154,8 @@ def _rotation(yaw_deg: float, pitch_deg: float) -> np.ndarray:
     return pitch @ yaw
 
 
-def render_preview(mesh: Mesh, *, size: int | None = None, yaw_deg: float = 25.0, pitch_deg: float = 15.0) -> np.ndarray:
+def render_preview(mesh: Mesh, *, size: int | None = None, yaw_deg: float = 25.0,
+                   pitch_deg: float = 15.0) -> np.ndarray:
     """Shaded picture [h, w, 3] uint8 (RGB) of ``mesh`` seen orthographically from a viewpoint turned by ``yaw_deg``
     about the vertical axis and ``pitch_deg`` about the horizontal one (around the mesh's centroid); Lambertian
     headlight from the upper left, vertex colours when the mesh has them, z-buffered triangles. ``size``: longest

@@ -16,7 +16,6 @@ it has no cell below K = 3).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -31,7 +30,7 @@ from torch import nn
 from geoprior.checkpoint import read_state_dict
 from geoprior.eval.metrics import gt_valid_mask
 from geoprior.eval.runner import evaluate_object, find_objects, k_label
-from geoprior.io.datasets import PSObject, read_object
+from geoprior.io.objects import PSObject, read_object
 
 from .loop import CHECKPOINT_FORMAT, TrainConfig, _load_model_state, load_init
 from .tasks import get_task
@@ -158,38 +157,7 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines) + f"\n\nHeld-out scenes: {counts}. Mean angular error in degrees.\n"
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m geoprior.train.ablation", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--test", action="append", required=True, metavar="DIR", help="held-out scene folder")
-    parser.add_argument("--run", action="append", required=True, metavar="LABEL=RUN_DIR",
-                        help=f"a trained run, shipped weights (.safetensors with sidecar) or '{WOODHAM}'")
-    parser.add_argument("--k", default="1,2,4,8,16", help="comma-separated K values (default 1,2,4,8,16)")
-    parser.add_argument("--seed", type=int, default=0, help="image-subset seed")
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--out", required=True, metavar="PREFIX", help="writes PREFIX.md and PREFIX.json")
-    args = parser.parse_args(argv)
-    runs = []
-    for item in args.run:
-        label, sep, path = item.partition("=")
-        if not sep or not label or not path:
-            parser.error(f"--run must be LABEL=RUN_DIR, got {item!r}")
-        runs.append((label, path))
-    try:
-        ks = [int(k) for k in args.k.split(",")]
-    except ValueError:
-        parser.error(f"--k must be comma-separated integers, got {args.k!r}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    result = evaluate_runs(args.test, runs, ks, seed=args.seed)
-    table = format_table(result)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".md").write_text(table)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    print(table)
-    return 0
+if __name__ == "__main__":  # the older entry point, kept: it runs the command ``geoprior ablation``
+    from geoprior.cli import main
 
-
-if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(["ablation", *sys.argv[1:]]))

@@ -44,7 +44,7 @@ from geoprior.checkpoint import (
     read_state_dict,
     save_safetensors,
 )
-from geoprior.context import smooth_glc, smoothing_kernel_size
+from geoprior.decoder.context import smooth_glc, smoothing_kernel_size
 from geoprior.data import (
     SceneBatchSampler,
     SceneDataset,

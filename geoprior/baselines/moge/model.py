@@ -210,7 +210,8 @@ def load_moge(path: str | Path, *, version: int | None = None, backbone_sizes: M
     """A whole MoGe model from its ``model.pt`` (``{'model_config', 'model'}``), loaded strictly (every key of the
     file used, none missing; problems named). ``backbone_sizes`` (embed_dim, depth, num_heads) overrides the ViT
     size the config names; ``model_config`` replaces a missing or wrong one. Returned in eval mode."""
-    from ...checkpoint import load_strict, moge_file_version, read_moge_file
+    from ...branches.moge import moge_file_version, read_moge_file
+    from ...checkpoint import load_strict
 
     config, state_dict = read_moge_file(path)
     config = dict(model_config or config or {})

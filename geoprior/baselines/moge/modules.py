@@ -87,7 +87,8 @@ class MoGe1Head(nn.Module):
 
 
 class Resampler(nn.Sequential):
-    """×2 upsampler: ``conv_transpose`` (ConvT k2 s2, conv) or ``bilinear`` (upsample, conv); [B,Ci,h,w] -> [B,Co,2h,2w]."""
+    """×2 upsampler: ``conv_transpose`` (ConvT k2 s2, conv) or ``bilinear`` (upsample, conv);
+    [B,Ci,h,w] -> [B,Co,2h,2w]."""
 
     def __init__(self, cin: int, cout: int, kind: str) -> None:
         if kind == "conv_transpose":

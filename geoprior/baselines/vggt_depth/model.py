@@ -52,7 +52,8 @@ class VGGTDepthOutput:
 class VGGTDepth(nn.Module):
     """VGGT's depth and camera predictions (keys ``aggregator.*``, ``depth_head.*``, ``camera_head.*``).
 
-    The aggregator can be shared with a GeoUniPS geometry branch (``VGGTDepth(cfg, aggregator=model.geometry.backbone)``);
+    The aggregator can be shared with a GeoUniPS geometry branch
+    (``VGGTDepth(cfg, aggregator=model.geometry.backbone)``);
     the heads then come from VGGT-1B's file. Shapes: images [B, S, 3, H, W] in [0, 1] (H, W multiples of 14)
     -> :class:`VGGTDepthOutput`; :meth:`normals` -> DiLiGenT-frame normals [B, S, H, W, 3] and valid [B, S, H, W].
     """

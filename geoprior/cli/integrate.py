@@ -1,45 +1,30 @@
-"""``geoprior integrate`` (a plugin of :mod:`geoprior.cli`) and the surface options/outputs that ``predict --surface``
-shares: OUT/depth.npy, depth.exr, depth.png, K.txt (perspective), mesh.ply (and mesh.obj with --obj), preview.png,
-surface.json. Depth is along the optical axis whatever the frame; mesh vertices and normals are in ``--frame``
-(with ``opencv``, a perspective mesh's vertices are exactly K's pinhole back-projection of depth.npy)."""
+"""``geoprior integrate``: a normal map -> depth, mesh and preview; and the surface options of ``predict --surface``.
+
+The files written are :mod:`geoprior.surface.outputs`'s. Depth is along the optical axis whatever the frame; mesh
+vertices and normals are in ``--frame`` (with ``opencv``, a perspective mesh's vertices are exactly K's pinhole
+back-projection of depth.npy).
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from geoprior.errors import UsageError
 from geoprior.frames import FRAMES
-from geoprior.io.atomic import publish_file, atomic_write_text
 from geoprior.io.images import read_image, read_mask, read_normals
 from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
 from geoprior.surface.integrate import METHODS, Surface, integrate
 from geoprior.surface.linear import ConvergenceError, import_scipy
-from geoprior.surface.writers import (
-    depth_png_levels,
-    write_depth_exr,
-    write_depth_npy,
-    write_depth_png,
-    write_intrinsics,
-    write_mesh_obj,
-    write_mesh_ply,
-    write_preview,
-)
+from geoprior.surface.outputs import SURFACE_FILES, publish_surface, write_surface_outputs
 
-__all__ = ["SURFACE_FILES", "add_surface_options", "camera_from_args", "integrate_with_progress", "register",
-           "write_surface_outputs"]
-
-SURFACE_FILES = ("depth.npy", "depth.exr", "depth.png", "mesh.ply", "preview.png", "surface.json")
-#: Files written only with some options (--obj; a perspective camera).
-OPTIONAL_FILES = ("mesh.obj", "K.txt")
+__all__ = ["add_surface_options", "camera_from_args", "integrate_with_progress", "register"]
 
 
 def add_surface_options(parser: argparse.ArgumentParser, *, method_flag: str = "--method") -> None:
@@ -95,39 +80,6 @@ def integrate_with_progress(normals: np.ndarray, mask: np.ndarray | None, camera
             bar.close()
 
 
-def write_surface_outputs(folder: Path, surface: Surface, colors: np.ndarray | None = None, *, obj: bool = False,
-                          extra: dict[str, Any] | None = None, frame: str = "diligent") -> list[str]:
-    """Write the surface files into ``folder`` (normally a temporary one); returns their names.
-
-    Mesh vertices and normals are written in camera frame ``frame``; depth is the same in every frame; a
-    perspective camera's matrix goes to K.txt."""
-    mesh = surface.mesh(colors)
-    write_depth_npy(folder / "depth.npy", surface)
-    write_depth_exr(folder / "depth.exr", surface)
-    write_depth_png(folder / "depth.png", surface)
-    names = list(SURFACE_FILES[:3])
-    if surface.camera.kind == "perspective":
-        names.append(write_intrinsics(folder / "K.txt", surface.camera).name)
-    write_mesh_ply(folder / "mesh.ply", mesh.in_frame(frame))
-    names.append("mesh.ply")
-    if obj:
-        write_mesh_obj(folder / "mesh.obj", mesh.in_frame(frame))
-        names.append("mesh.obj")
-    write_preview(folder / "preview.png", mesh)
-    names += ["preview.png", "surface.json"]
-    _, lo, hi = depth_png_levels(surface)
-    record = {**surface.to_json(), **(extra or {}),
-              "frame": frame,
-              "mesh": {"vertices": len(mesh.vertices), "faces": len(mesh.faces), "colors": mesh.colors is not None,
-                       "frame": frame},
-              "depth_png": {"encoding": "0 outside the mask, else 1 + 65534 * (nearness - lo) / (hi - lo)",
-                            "nearness": "height" if surface.camera.kind == "orthographic" else "-depth",
-                            "lo": lo, "hi": hi},
-              "outputs": names}
-    atomic_write_text(folder / "surface.json", json.dumps(record, indent=2, allow_nan=False) + "\n")
-    return names
-
-
 def _check_output(out: Path, inputs: list[Path], names: list[str], overwrite: bool) -> None:
     """Refuse, before anything runs or is written, an output folder that is a file, contains an input, or holds
     files of ours (without --overwrite)."""
@@ -137,24 +89,11 @@ def _check_output(out: Path, inputs: list[Path], names: list[str], overwrite: bo
     for path in inputs:
         if path.resolve().is_relative_to(where):
             raise UsageError(f"{out}: the output folder contains the input {path}; write the surface to another folder "
-                           "(-o), so that no input is replaced")
+                             "(-o), so that no input is replaced")
     existing = [name for name in names if (out / name).exists()]
     if existing and not overwrite:
         raise UsageError(f"{out}: holds {', '.join(existing)} already; pass --overwrite to replace these files "
-                       "(other files in the folder are left alone)")
-
-
-def _publish(tmp: Path, out: Path, names: list[str], overwrite: bool) -> None:
-    """Move the finished files from ``tmp`` (inside ``out``) into ``out``, file by file; with ``overwrite``, files
-    an earlier surface.json listed that this run did not write (mesh.obj, K.txt) are removed, nothing else."""
-    try:
-        earlier = json.loads((out / "surface.json").read_text()).get("outputs", [])
-    except (OSError, ValueError, AttributeError):
-        earlier = []
-    for name in names:
-        publish_file(tmp / name, out / name, overwrite)
-    for name in set(earlier) & set(OPTIONAL_FILES) - set(names):
-        (out / name).unlink(missing_ok=True)
+                         "(other files in the folder are left alone)")
 
 
 def _cmd_integrate(args: argparse.Namespace) -> int:
@@ -190,7 +129,7 @@ def _cmd_integrate(args: argparse.Namespace) -> int:
         extra = {"normals": str(args.normals), "input_frame": normal_map.frame, "input_read": normal_map.layout,
                  "mask": str(args.mask) if args.mask else None, "colors": str(args.colors) if args.colors else None}
         names = write_surface_outputs(tmp, surface, colors, obj=args.obj, extra=extra, frame=args.frame)
-        _publish(tmp, out, names, args.overwrite)
+        publish_surface(tmp, out, names, args.overwrite)
     except BaseException:
         if created:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -1,7 +1,6 @@
-"""``geoprior train``: argparse front end of :func:`geoprior.train.train` (registered by ``geoprior/cli.py``).
+"""``geoprior train``: the command line of :func:`geoprior.train.train`.
 
 Several processes: ``torchrun --nproc_per_node N -m geoprior train --data DIR --preset NAME --out RUN_DIR``.
-This module also runs on its own: ``python -m geoprior.train.cli train ...``.
 """
 from __future__ import annotations
 
@@ -12,6 +11,9 @@ import sys
 from typing import Any
 
 import torch
+
+from geoprior.train import TrainConfig, train
+from geoprior.train.cost import step_cost_report
 
 __all__ = ["config_from_args", "register", "run"]
 
@@ -103,20 +105,20 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def config_from_args(args: argparse.Namespace):
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """argparse namespace -> :class:`geoprior.train.TrainConfig`."""
-    from .loop import TrainConfig
-
     freeze = tuple(name.strip() for item in args.freeze for name in item.split(",") if name.strip())
     return TrainConfig(
-        data=tuple(args.data), out=args.out, task=args.task, preset=args.preset, layout=args.layout, val_data=tuple(args.val_data),
+        data=tuple(args.data), out=args.out, task=args.task, preset=args.preset, layout=args.layout,
+        val_data=tuple(args.val_data),
         val_fraction=args.val_fraction, max_val_scenes=args.max_val_scenes, image_size=args.image_size,
         num_images=args.num_images, val_num_images=args.val_num_images, batch_size=args.batch_size,
         pixel_samples=args.pixel_samples, val_pixel_samples=args.val_pixel_samples, lr=args.lr,
         weight_decay=args.weight_decay, lr_decay=args.lr_decay, decay_every_epochs=args.decay_every,
         warmup_epochs=args.warmup_epochs, epochs=args.epochs, steps=args.steps, seed=args.seed,
         augment=args.augment, colour_swap=args.colour_swap, normalisation=args.normalisation,
-        dropout=args.dropout, init=args.init, init_projector=args.init_projector, freeze=freeze, resume=args.resume, ckpt_every=args.ckpt_every,
+        dropout=args.dropout, init=args.init, init_projector=args.init_projector, freeze=freeze, resume=args.resume,
+        ckpt_every=args.ckpt_every,
         log_every=args.log_every, val_every=args.val_every, save_frozen=args.save_frozen, workers=args.workers,
         device=args.device, precision=args.precision, grad_clip=args.grad_clip, deterministic=args.deterministic,
         num_threads=args.threads, progress=args.progress,
@@ -132,9 +134,6 @@ def _device(name: str) -> torch.device:
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``geoprior train``: configure logging (rank 0 at INFO), say what a step will cost (rank 0),
     train, print where results are."""
-    from .cost import step_cost_report
-    from .loop import train
-
     rank = int(os.environ.get("RANK", "0"))
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING,
@@ -150,10 +149,3 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger(__name__).info("finished at step %d: last loss %s, val MAE %s; weights in %s",
                                      result.step, result.loss, result.val_mae, result.run_dir / "model.safetensors")
     return 0
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="geoprior")
-    register(parser.add_subparsers(required=True))
-    arguments = parser.parse_args()
-    raise SystemExit(arguments.func(arguments))

@@ -1,17 +1,16 @@
 """``geoprior render``: generate a synthetic photometric-stereo training set (see :mod:`geoprior.render.writer`).
 
-The main ``geoprior/cli.py`` calls :func:`register`; ``python -m geoprior.render.cli ...`` runs it standalone.
+Mitsuba is imported only when a render runs, so ``geoprior --help`` never needs it.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import sys
 import time
 from pathlib import Path
 
-__all__ = ["main", "register", "run"]
+__all__ = ["register", "run"]
 
 _logger = logging.getLogger(__name__)
 
@@ -108,16 +107,3 @@ def run(args: argparse.Namespace) -> int:
     rate = counts["rendered"] / minutes if minutes > 0 and counts["rendered"] else 0.0
     _logger.info("done: %d rendered, %d skipped, %.2f scenes/min", counts["rendered"], counts["skipped"], rate)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry: ``python -m geoprior.render.cli render OUT --scenes N ...``."""
-    parser = argparse.ArgumentParser(prog="geoprior")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""``geoprior report RESULTS -o report.html``: one self-contained HTML page over a ``predict`` or ``eval`` output.
+"""The HTML report over a ``predict`` or ``eval`` output (``geoprior report RESULTS -o report.html``), one file.
 
 The page needs no network and no script: every image is inlined as a ``data:`` URI. ``predict`` folders
 (RESULTS/<object>/result.json): a table (MAE, images used, time, frame, layout) and per object the input preview,
@@ -9,7 +9,6 @@ when several K were run, the MAE-versus-K curve (inline SVG).
 
 from __future__ import annotations
 
-import argparse
 import base64
 import html
 import json
@@ -22,7 +21,7 @@ import numpy as np
 
 from geoprior.io.atomic import atomic_write_text
 
-__all__ = ["build_report", "register", "write_report"]
+__all__ = ["build_report", "write_report"]
 
 #: Error maps of ``predict`` and the range of their colour bars (degrees); see geoprior.io.images.write_error_map.
 ERROR_MAPS = {"error.png": 90.0, "error30.png": 30.0}
@@ -213,18 +212,3 @@ def build_report(results: str | Path) -> str:
 def write_report(results: str | Path, output: str | Path, *, overwrite: bool = False) -> Path:
     """Write :func:`build_report` to ``output`` (atomic; an existing file only with ``overwrite``)."""
     return atomic_write_text(output, build_report(results), overwrite=overwrite)
-
-
-def _cmd_report(args: argparse.Namespace) -> int:
-    path = write_report(args.results, args.output, overwrite=args.overwrite)
-    print(f"{args.results} -> {path}")
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``geoprior report``."""
-    p = subparsers.add_parser("report", help="one self-contained HTML page over a predict or eval output")
-    p.add_argument("results", help="predict output folder, eval --json file, or eval --records folder")
-    p.add_argument("-o", "--output", required=True, help="the HTML file to write (images inlined)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    p.set_defaults(func=_cmd_report)

@@ -1,10 +1,10 @@
 """``geoprior demo``: the main job on an embedded default, with nothing downloaded.
 
-Renders an analytic scene (:mod:`geoprior.synthetic`: a textured, glossy blob under 16 known lights),
+Renders an analytic scene (:mod:`geoprior.render.blob`: a textured, glossy blob under 16 known lights),
 writes it as a DiLiGenT object, recovers normals with Woodham's calibrated least squares and with
 GeoUniPS (the shipped demo weights, or ``--checkpoint``), with all 16 images and with a single one (where
 only a prior can help: least squares needs three lights), then refines GeoUniPS's K = 16 normals with the
-images' shading (:mod:`geoprior.refine`, still with no light information), and writes normal maps, error maps,
+images' shading (:mod:`geoprior.shading.refine`, still with no light information), and writes normal maps, error maps,
 one picture (``summary.png``: a row for K = 16, a row for K = 1) plus ``results.json``.
 """
 from __future__ import annotations
@@ -17,6 +17,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from geoprior.eval import angular_error_map, mean_angular_error
+from geoprior.eval.runner import run_object
+from geoprior.io import read_object, write_error_map, write_normal_png, write_tiled_preview
+from geoprior.io.atomic import atomic_write, atomic_write_text
+from geoprior.models.pretrained import default_checkpoint, load_model
+from geoprior.predict import Predictor, select_images
+from geoprior.render.blob import render_blob, write_diligent
+from geoprior.shading.refine import MIN_REFINE_IMAGES, refine_with_shading
 
 __all__ = ["DEMO_KS", "describe_checkpoint", "register", "run_demo"]
 
@@ -67,14 +76,6 @@ def _error_bgr(err: np.ndarray, mask: np.ndarray, vmax: float = 30.0) -> np.ndar
 def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed: int = 0,
              overwrite: bool = False, device: str = "cpu") -> dict:
     """Run the demo into ``out``; returns the results dict (also written to ``out/results.json``)."""
-    from .cli import default_checkpoint, load_model
-    from .eval import angular_error_map, mean_angular_error
-    from .eval.runner import run_object
-    from .io import read_object, write_error_map, write_normal_png, write_tiled_preview
-    from .io.atomic import atomic_write, atomic_write_text
-    from .predict import Predictor, select_images
-    from .refine import MIN_REFINE_IMAGES, refine_with_shading
-    from .synthetic import render_blob, write_diligent
 
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -168,6 +169,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``demo`` to the ``geoprior`` command line."""
     p = subparsers.add_parser("demo", help="render a scene, run Woodham and GeoUniPS, write pictures",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("-o", "--out", default="geoprior_demo", help="output folder (default: geoprior_demo)")

@@ -58,9 +58,9 @@ def render_blob(size: int = 128, num_lights: int = 16, seed: int = 0) -> BlobSce
     albedo = 0.35 + 0.3 * np.stack([np.sin(6 * x + 7 * hue[i] + 3 * np.cos(4 * y)) for i in range(3)], -1) ** 2
     view = np.array([0.0, 0.0, 1.0])
     images = []
-    for l, e in zip(dirs, intensities):
-        diffuse = np.clip(n @ l, 0, None)
-        half = (l + view) / np.linalg.norm(l + view)
+    for light, e in zip(dirs, intensities):
+        diffuse = np.clip(n @ light, 0, None)
+        half = (light + view) / np.linalg.norm(light + view)
         spec = 0.35 * np.clip(n @ half, 0, None) ** 40 * (diffuse > 0)
         images.append((albedo * diffuse[..., None] + spec[..., None]) * e * interior[..., None])
     stack = np.stack(images).astype(np.float32)

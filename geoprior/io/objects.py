@@ -49,7 +49,7 @@ _logger = logging.getLogger(__name__)
 #: Ground-truth normal maps of an object folder, in order of preference, with their encoding: the official
 #: GeoUniPS/SDM-UniPS loader's names first (``normal.png``, ``normal.tif``, ``gt_normal.png``; 2v/max - 1), then
 #: DiLiGenT's ``Normal_gt.png`` (v/128 - 1), a geoprior extension. Used by :func:`read_ps_folder` and
-#: :func:`geoprior.transforms.load_official` alike.
+#: :func:`geoprior.data.transforms.load_official` alike.
 GT_NORMAL_FILES: tuple[tuple[str, Literal["unit", "diligent"]], ...] = (
     ("normal.png", "unit"), ("normal.tif", "unit"), ("gt_normal.png", "unit"), ("Normal_gt.png", "diligent"),
 )

@@ -1,0 +1,63 @@
+"""Old import paths of moved modules (docs/architecture.md, "Old import paths") still work for one release."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+
+import geoprior
+from geoprior._moved import MOVED
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("old", sorted(MOVED))
+def test_an_old_path_warns_and_gives_the_new_module(old: str) -> None:
+    sys.modules.pop(old, None)
+    with pytest.warns(FutureWarning, match=f"{old} has moved to"):
+        module = importlib.import_module(old)
+    new = MOVED[old]
+    if isinstance(new, str):  # the same module object: patching one name patches both
+        assert module is importlib.import_module(new)
+        assert module.__spec__.name == new  # the import system's bookkeeping is the new module's own
+    else:  # a split module: its old path gathers the public names of the parts
+        for part in map(importlib.import_module, new):
+            assert all(getattr(module, name) is getattr(part, name) for name in part.__all__)
+
+
+def test_the_new_paths_import_without_warnings() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FutureWarning)
+        for new in {n for value in MOVED.values() for n in ((value,) if isinstance(value, str) else value)}:
+            importlib.import_module(new)
+
+
+def test_moved_key_filters_keep_their_old_names() -> None:
+    from geoprior import checkpoint
+    from geoprior.branches.aggregator import filter_vggt_1b
+    from geoprior.branches.moge import filter_moge_backbone
+
+    with pytest.warns(FutureWarning, match="moved to geoprior.branches.aggregator.filter_vggt_1b"):
+        assert checkpoint.filter_vggt_1b is filter_vggt_1b
+    with pytest.warns(FutureWarning):
+        assert checkpoint.filter_moge_backbone is filter_moge_backbone
+    with pytest.raises(AttributeError, match="no attribute 'not_a_filter'"):
+        checkpoint.not_a_filter  # noqa: B018
+
+
+def test_old_command_modules_still_run_as_scripts(tmp_path: Path) -> None:
+    """``python -m geoprior.train.cli train ...`` (and render.cli) run the command line with the same arguments;
+    ``python -m geoprior.train.ablation`` runs ``geoprior ablation``."""
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    for module, argv, expect in (("geoprior.train.cli", ["train", "--help"], "--pixel-samples"),
+                                 ("geoprior.train.ablation", ["--help"], "--run LABEL=RUN_DIR")):
+        done = subprocess.run([sys.executable, "-W", "ignore::FutureWarning", "-m", module, *argv], cwd=tmp_path,
+                              env=env, capture_output=True, text=True, timeout=120, check=False)
+        assert done.returncode == 0 and expect in done.stdout, (module, done.stderr[-2000:])
+    assert geoprior.__version__

@@ -1,0 +1,197 @@
+"""The layers contract of docs/architecture.md: no import cycle, no import that points up, a docstring per module.
+
+Every import counts, at module level or inside a function (and under ``TYPE_CHECKING``), except the
+``if __name__ == "__main__":`` block of a script, which runs only as ``python -m`` and is no dependency of the
+module. ``from package import name`` depends on ``package.name`` when that is a module, else on ``package``.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = {"geoprior": ROOT / "geoprior", "geoprior_adapters": ROOT / "adapters"}
+
+#: docs/architecture.md's layers, top to bottom; rooms in one layer must not import each other.
+LAYERS: list[tuple[str, ...]] = [
+    ("geoprior_adapters",),
+    ("geoprior.cli",),
+    ("geoprior.train",),
+    ("geoprior.eval",),
+    ("geoprior.predict",),
+    ("geoprior.models", "geoprior.baselines"),
+    ("geoprior.decoder",),
+    ("geoprior.branches",),
+    ("geoprior.layers",),
+    ("geoprior.data", "geoprior.shading", "geoprior.surface", "geoprior.render"),
+    ("geoprior.checkpoint",),
+    ("geoprior.hub",),
+    ("geoprior.io",),
+    ("geoprior.presets",),
+    ("geoprior.config", "geoprior.precision", "geoprior.distributed", "geoprior.depth_normals"),
+    ("geoprior.frames", "geoprior.errors", "geoprior.weights", "geoprior._moved", "geoprior.registry"),
+]
+#: The public face: it re-exports from every layer and nothing imports it from inside the package.
+FACE = ("geoprior", "geoprior.__main__")
+
+
+def _modules() -> dict[str, Path]:
+    found = {}
+    for package, base in PACKAGES.items():
+        for path in sorted(base.rglob("*.py")):
+            parts = [package, *path.relative_to(base).with_suffix("").parts]
+            if parts[-1] == "__init__":
+                parts.pop()
+            found[".".join(parts)] = path
+    return found
+
+
+MODULES = _modules()
+
+
+def _is_main_block(node: ast.AST) -> bool:
+    return (isinstance(node, ast.If) and isinstance(node.test, ast.Compare)
+            and isinstance(node.test.left, ast.Name) and node.test.left.id == "__name__")
+
+
+def _walk(node: ast.AST) -> Iterator[ast.AST]:
+    for child in ast.iter_child_nodes(node):
+        if _is_main_block(child):
+            continue
+        yield child
+        yield from _walk(child)
+
+
+def _known(name: str) -> str | None:
+    while name and name not in MODULES:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+def _imports(module: str) -> set[str]:
+    path = MODULES[module]
+    tree = ast.parse(path.read_text(), str(path))
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    targets: set[str] = set()
+    for node in _walk(tree):
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                source = ".".join(base + ([node.module] if node.module else []))
+            else:
+                source = node.module or ""
+            names = [f"{source}.{a.name}" if f"{source}.{a.name}" in MODULES else source for a in node.names]
+        else:
+            continue
+        targets |= {t for t in map(_known, names) if t is not None and t != module}
+    return targets
+
+
+GRAPH = {module: _imports(module) for module in MODULES}
+
+
+def _layer(module: str) -> tuple[int, str]:
+    for index, rooms in enumerate(LAYERS):
+        for room in rooms:
+            if module == room or module.startswith(room + "."):
+                return index, room
+    raise AssertionError(f"{module} is in no layer of docs/architecture.md: add it there and to LAYERS")
+
+
+def test_every_module_has_a_layer_and_says_what_it_owns() -> None:
+    missing = []
+    for module, path in MODULES.items():
+        if module not in FACE:
+            _layer(module)
+        doc = ast.get_docstring(ast.parse(path.read_text()))
+        if not doc or not doc.splitlines()[0].strip():
+            missing.append(module)
+    assert not missing, f"modules without a first docstring line: {missing}"
+
+
+def test_no_import_points_up_or_across_a_layer() -> None:
+    wrong = []
+    for module, targets in GRAPH.items():
+        if module in FACE:
+            continue
+        level, room = _layer(module)
+        for target in sorted(targets):
+            if target in FACE:
+                wrong.append(f"{module} -> {target} (the public face)")
+                continue
+            target_level, target_room = _layer(target)
+            if target_level < level or (target_level == level and target_room != room):
+                wrong.append(f"{module} -> {target}")
+    assert not wrong, "imports against the layers of docs/architecture.md:\n" + "\n".join(wrong)
+
+
+def _cycles() -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found = []
+    for root in GRAPH:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(GRAPH[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(GRAPH[child]))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                component = []
+                while True:
+                    member = stack.pop()
+                    on_stack.discard(member)
+                    component.append(member)
+                    if member == node:
+                        break
+                if len(component) > 1:
+                    found.append(sorted(component))
+    return found
+
+
+def test_no_import_cycle() -> None:
+    assert _cycles() == []
+
+
+@pytest.mark.parametrize("edges, expected", [
+    ({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}, [["a", "b", "c"]]),
+    ({"a": {"b"}, "b": set()}, []),
+])
+def test_the_cycle_finder_finds_cycles(monkeypatch: pytest.MonkeyPatch, edges, expected) -> None:
+    """The check above can fail: on a graph with a cycle it reports exactly that cycle."""
+    monkeypatch.setattr(sys.modules[__name__], "GRAPH", edges)
+    assert _cycles() == expected
+
+
+def test_the_import_reader_sees_function_level_imports_and_skips_main_blocks(tmp_path: Path,
+                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    source = tmp_path / "probe.py"
+    source.write_text('"""Probe."""\ndef f():\n    from geoprior.cli import main\n'
+                      'if __name__ == "__main__":\n    import geoprior.train\n')
+    monkeypatch.setitem(MODULES, "geoprior.io.probe", source)
+    assert _imports("geoprior.io.probe") == {"geoprior.cli"}
