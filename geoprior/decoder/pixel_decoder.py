@@ -112,20 +112,28 @@ class PixelDecoder(nn.Module):
         out["normal"] = unit(out["fine_raw"])
         return out
 
-    def decode_pixels(self, glc: Tensor, images: Tensor, ids: Tensor, *,
-                      precision: PrecisionPolicy | None = None) -> dict[str, Tensor]:
-        """One pixel set of one stack. glc [K, C, h, w] (smoothed), images [K, 3, Hd, Wd], ids [N] -> dict of [N, 3].
+    def decode_pixel_sets(self, glc: Tensor, images: Tensor, ids: Tensor, *,
+                          precision: PrecisionPolicy | None = None) -> dict[str, Tensor]:
+        """One pixel set per stack, decoded together. glc [G, K, C, h, w] (smoothed), images [G, K, 3, Hd, Wd],
+        ids [G, N] flat indices into Hd×Wd -> dict of [G, N, 3] (see :meth:`decode_features`).
 
         GLC values are sampled at the glc's dtype (stage "sampling": bf16 only in a custom policy), then cast to
         the observations' dtype.
         """
         policy = precision or _FP32
         H, W = images.shape[-2:]
+        patch = self.observation_patch
         with policy.region("sampling", glc):
             src = glc.to(torch.bfloat16) if policy.is_bf16("sampling") else glc
-            values = sample_glc(src, ids, H, W).to(images.dtype)
-        out = self.decode_features(values[None], gather_pixels(images, ids, self.observation_patch)[None],
-                                   precision=policy)
+            values = torch.stack([sample_glc(src[g], ids[g], H, W) for g in range(len(ids))]).to(images.dtype)
+        observations = torch.stack([gather_pixels(images[g], ids[g], patch) for g in range(len(ids))])
+        return self.decode_features(values, observations, precision=policy)
+
+    def decode_pixels(self, glc: Tensor, images: Tensor, ids: Tensor, *,
+                      precision: PrecisionPolicy | None = None) -> dict[str, Tensor]:
+        """One pixel set of one stack. glc [K, C, h, w] (smoothed), images [K, 3, Hd, Wd], ids [N] -> dict of [N, 3]
+        (:meth:`decode_pixel_sets` of one stack)."""
+        out = self.decode_pixel_sets(glc[None], images[None], ids[None], precision=precision)
         return {k: v[0] for k, v in out.items()}
 
     def forward(self, glc: Tensor, images: Tensor, mask: Tensor, *, pixel_samples: int = 10000,

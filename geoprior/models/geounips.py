@@ -217,15 +217,41 @@ class GeoUniPS(nn.Module):
         Hd = int(decoder_resolution or H)
         obs = F.interpolate(images.flatten(0, 1), size=(Hd, Hd), mode="bilinear", align_corners=False)
         mask_dec = F.interpolate(mask, size=(Hd, Hd), mode="nearest")
-        with policy.region("context", glc):
-            glc = glc.to(torch.bfloat16) if policy.is_bf16("context") else at_least_float32(glc)
-            if self.config.glc_smoothing:
-                canon = int(canonical_resolution or self.config.canonical_resolution)
-                glc = smooth_glc(glc, smoothing_kernel_size(Hd, canon), self.config.smoothing_sigma)
+        glc = self._smooth_context(glc, Hd, canonical_resolution, policy)
         if chunks is not None and len(chunks) and isinstance(chunks[0], Tensor) and chunks[0].ndim == 1 and B == 1:
             chunks = [chunks]
         return self.decoder(glc, obs.unflatten(0, (B, K)), mask_dec, pixel_samples=pixel_samples,
                             generator=_as_generator(generator), chunks=chunks, precision=policy)
+
+    def decode_pixels(self, glc: Tensor, images: Tensor, pixel_ids: Tensor, *,
+                      canonical_resolution: int | None = None,
+                      precision: PrecisionLike | None = None) -> dict[str, Tensor]:
+        """Decoder outputs at chosen pixels of each stack, all stacks in one pass (the training forward).
+
+        glc [B, K, C, g, g] (:meth:`encode`), images [B, K, 3, H, H] (the observations on the square decoder
+        grid), pixel_ids [B, N] flat indices into H×H -> dict of [B, N, 3]: ``normal`` (unit), ``fine_raw`` and,
+        for the dual decoder, ``base`` (unit) and ``base_raw``. The GLC is smoothed and sampled as in
+        :meth:`decode`; there the pixels are the mask's, chunk by chunk, here the regressors attend across the N.
+        """
+        B, _, _, H, W = images.shape
+        if H != W:
+            raise ValueError(f"the decoder grid is square: images must be [B, K, 3, H, H], got {H}x{W}")
+        if pixel_ids.shape[0] != B:
+            raise ValueError(f"pixel_ids has {pixel_ids.shape[0]} rows for {B} stacks")
+        policy = self._policy(precision)
+        glc = self._smooth_context(glc, H, canonical_resolution, policy)
+        return self.decoder.decode_pixel_sets(glc, images, pixel_ids, precision=policy)
+
+    def _smooth_context(self, glc: Tensor, decoder_size: int, canonical_resolution: int | None,
+                        policy: PrecisionPolicy) -> Tensor:
+        """The GLC the decoder samples: [B, K, C, g, g] in (at least) float32, smoothed for a decoder grid of side
+        ``decoder_size`` (stage "context": bf16 only in a custom policy)."""
+        with policy.region("context", glc):
+            glc = glc.to(torch.bfloat16) if policy.is_bf16("context") else at_least_float32(glc)
+            if self.config.glc_smoothing:
+                canon = int(canonical_resolution or self.config.canonical_resolution)
+                glc = smooth_glc(glc, smoothing_kernel_size(decoder_size, canon), self.config.smoothing_sigma)
+        return glc
 
     def forward(self, images: Tensor, mask: Tensor | None = None, *, decoder_resolution: int | None = None,
                 pixel_samples: int = 10000, generator: torch.Generator | int | None = None,

@@ -44,7 +44,6 @@ from geoprior.checkpoint import (
     read_state_dict,
     save_safetensors,
 )
-from geoprior.decoder.context import smooth_glc, smoothing_kernel_size
 from geoprior.data import (
     SceneBatchSampler,
     SceneDataset,
@@ -54,7 +53,7 @@ from geoprior.data import (
     find_scenes,
     split_scenes,
 )
-from geoprior.decoder import gather_pixels, masked_indices, rng_device, sample_glc
+from geoprior.decoder import masked_indices, rng_device
 from geoprior.distributed import Process as _Process
 from geoprior.distributed import barrier as _barrier
 from geoprior.distributed import setup_process as _setup_process
@@ -368,19 +367,8 @@ class TrainingStep(nn.Module):
         return self
 
     def forward(self, images: Tensor, mask: Tensor, pixel_ids: Tensor) -> dict[str, Tensor]:
-        G, _, _, H, W = images.shape
-        if H != W:
-            raise ValueError(f"training images must be square, got {H}x{W}")
-        if pixel_ids.shape[0] != G:
-            raise ValueError(f"pixel_ids has {pixel_ids.shape[0]} rows for {G} scenes")
-        cfg = self.model.config
         glc = self.model.encode(images, mask)  # [G, K, C, g, g]; float32 under every named precision
-        if cfg.glc_smoothing:
-            glc = smooth_glc(glc, smoothing_kernel_size(H, cfg.canonical_resolution), cfg.smoothing_sigma)
-        patch = self.model.decoder.observation_patch
-        glc_ids = torch.stack([sample_glc(glc[g], pixel_ids[g], H, W) for g in range(G)])  # [G, N, K, C]
-        obs = torch.stack([gather_pixels(images[g], pixel_ids[g], patch) for g in range(G)])  # [G, N, K, 3p²]
-        return self.model.decoder.decode_features(glc_ids, obs, precision=self.model.precision)
+        return self.model.decode_pixels(glc, images, pixel_ids)  # the square S×S grid is the decoder's
 
 
 def _pixel_ids(batch: Mapping[str, Any], num_pixels: int) -> Tensor:
