@@ -18,7 +18,7 @@ from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import geoprior.decoder.pixel_decoder as pixel_decoder_module
-import geoprior.train.loop as train_loop
+import geoprior.train.ps as train_ps
 from geoprior import GeoUniPS
 from geoprior.decoder import split_into_chunks
 from geoprior.predict import Predictor
@@ -231,10 +231,10 @@ def test_every_draw_uses_its_generators_device(monkeypatch):
     g = torch.Generator().manual_seed(0)
     real_mask = torch.zeros(32, 32)
     real_mask[3:20, 5:30] = 1
-    replay = ReplayIndices(monkeypatch, train_loop)
+    replay = ReplayIndices(monkeypatch, train_ps)
     replay.record()
-    train_loop.masked_indices(real_mask)
-    train_loop.masked_indices(real_mask)
+    train_ps.masked_indices(real_mask)
+    train_ps.masked_indices(real_mask)
     replay.replay()
     check = GeneratorCheck()
     with FakeTensorMode(allow_non_fake_inputs=True), check, torch.device(CUDA):

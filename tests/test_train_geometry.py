@@ -144,16 +144,16 @@ def test_init_projector_starts_the_projector_from_the_pretrained_one(pretrained,
 def test_a_checkpoint_from_before_a_new_setting_resumes_with_its_default(tmp_path: Path) -> None:
     import dataclasses
 
-    from geoprior.train.loop import _check_resume_config
+    from geoprior.train.config import check_resume_config
 
     cfg = TrainConfig(data=("d",), out=str(tmp_path), preset="micro", init="b.safetensors")
     old = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()
            if k not in ("task", "init_projector")}  # written before tasks and init_projector existed
-    _check_resume_config(old, cfg, tmp_path)  # no error: the old run was a PS run without a projector init
+    check_resume_config(old, cfg, tmp_path)  # no error: the old run was a PS run without a projector init
     with pytest.raises(ValueError, match="init_projector: False -> True"):
-        _check_resume_config(old, dataclasses.replace(cfg, init_projector=True), tmp_path)
+        check_resume_config(old, dataclasses.replace(cfg, init_projector=True), tmp_path)
     with pytest.raises(ValueError, match="task: 'ps' -> 'geometry'"):
-        _check_resume_config(old, dataclasses.replace(cfg, task="geometry"), tmp_path)
+        check_resume_config(old, dataclasses.replace(cfg, task="geometry"), tmp_path)
 
 
 def test_cli_passes_the_task(tmp_path: Path) -> None:

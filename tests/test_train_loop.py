@@ -250,7 +250,7 @@ def test_continuing_a_finished_run_keeps_its_weights_and_records_the_new_setting
         finished_run, data_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import shutil
 
-    from geoprior.train import loop
+    from geoprior.train import engine
     from geoprior.train.ablation import load_run
 
     run = tmp_path / "copy"
@@ -260,7 +260,7 @@ def test_continuing_a_finished_run_keeps_its_weights_and_records_the_new_setting
     def killed(_run) -> None:
         raise KeyboardInterrupt  # the continuation is stopped before its first new step
 
-    monkeypatch.setattr(loop, "_run_steps", killed)
+    monkeypatch.setattr(engine, "_run_steps", killed)
     with preserved_global_state(), pytest.raises(KeyboardInterrupt):
         train(tiny_config(data_root, run, resume=True, steps=6))
     assert not (run / "model.safetensors").exists()  # nothing stale for a reader of the run to take as final
@@ -272,3 +272,18 @@ def test_continuing_a_finished_run_keeps_its_weights_and_records_the_new_setting
         result = train(tiny_config(data_root, run, resume=True, steps=6))
     assert result.step == 6 and (run / "model_step4.safetensors").read_bytes() == step4
     assert (run / "model.safetensors").read_bytes() != step4 and load_run(run)[2] == "final"
+
+
+def test_the_deprecated_loop_module_warns_and_re_exports_the_training_api(monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib
+    import sys
+
+    import geoprior.train as api
+
+    monkeypatch.delitem(sys.modules, "geoprior.train.loop", raising=False)
+    with pytest.warns(DeprecationWarning, match="geoprior.train.loop is deprecated"):
+        loop = importlib.import_module("geoprior.train.loop")
+    for name in ("TrainConfig", "TrainResult", "TrainingStep", "train", "build_model", "load_init", "apply_freeze",
+                 "evaluate", "sample_pixels", "gather_targets", "build_optimizer", "build_scheduler"):
+        assert getattr(loop, name) is getattr(api, name), name
+    assert loop.PS_TASK is api.get_task("ps")

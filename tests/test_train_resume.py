@@ -27,8 +27,9 @@ from test_train_loop import preserved_global_state
 from torch.multiprocessing.spawn import ProcessExitedException
 
 import geoprior
-from geoprior.train import TrainConfig, loop, train
 from geoprior.cli.train import config_from_args, register
+from geoprior.distributed import Process
+from geoprior.train import TrainConfig, engine, run_state, train
 
 STEPS = 6
 
@@ -98,14 +99,14 @@ def _ddp_worker(rank: int, port: int, data: str, out: str, kill_at: int, resume:
     torch.set_num_threads(1)
     dist.init_process_group("gloo")
     if kill_at:
-        save = loop._save_checkpoint
+        save = engine.save_checkpoint
 
         def save_then_die(run: Any) -> None:
             save(run)
             if run.step == kill_at:  # both ranks, right after the checkpoint is on disk: no clean-up runs
                 os.kill(os.getpid(), signal.SIGKILL)
 
-        loop._save_checkpoint = save_then_die  # this forked child's copy only
+        engine.save_checkpoint = save_then_die  # this forked child's copy only
     train(_ddp_config(Path(data), Path(out), batch_size=1, resume=resume))
     dist.destroy_process_group()
 
@@ -156,15 +157,15 @@ def test_resuming_is_decided_from_what_every_rank_sees(tmp_path: Path, monkeypat
     (tmp_path / "run" / "checkpoints").mkdir(parents=True)
     (tmp_path / "run" / "checkpoints" / "last.pt").write_bytes(b"x")
     cfg = TrainConfig(data=(str(tmp_path),), out=str(tmp_path / "run"), resume=True)
-    proc = loop._Process(rank=0, world_size=2, device=torch.device("cpu"), owns_group=False)
+    proc = Process(rank=0, world_size=2, device=torch.device("cpu"), owns_group=False)
 
     def gather(out: list, value: object) -> None:
         out[:] = [value, False]  # what rank 1 reports
 
-    monkeypatch.setattr(loop.dist, "all_gather_object", gather)
+    monkeypatch.setattr(run_state.dist, "all_gather_object", gather)
     with pytest.raises(RuntimeError, match=r"not to rank\(s\) \[1\].*shares"):
-        loop._decide_resume(cfg, proc)
-    monkeypatch.setattr(loop.dist, "all_gather_object", lambda out, value: out.__setitem__(slice(None), [value] * 2))
-    assert loop._decide_resume(cfg, proc) is True
+        run_state.decide_resume(cfg, proc)
+    monkeypatch.setattr(run_state.dist, "all_gather_object", lambda out, value: out.__setitem__(slice(None), [value] * 2))
+    assert run_state.decide_resume(cfg, proc) is True
     with pytest.raises(FileExistsError, match="resume"):
-        loop._decide_resume(TrainConfig(data=(str(tmp_path),), out=str(tmp_path / "run")), proc)
+        run_state.decide_resume(TrainConfig(data=(str(tmp_path),), out=str(tmp_path / "run")), proc)

@@ -1,21 +1,9 @@
 """Training: the paper's loss, optimiser and schedule, a seeded resumable loop (single process or DDP), and its
 tasks (photometric stereo; the geometry pretraining of :mod:`geoprior.train.geometry`)."""
-from .loop import (
-    CHECKPOINT_FORMAT,
-    TrainConfig,
-    TrainingStep,
-    TrainResult,
-    WarmupStepDecay,
-    apply_freeze,
-    build_model,
-    build_optimizer,
-    build_scheduler,
-    evaluate,
-    gather_targets,
-    load_init,
-    sample_pixels,
-    train,
-)
+from .config import CHECKPOINT_FORMAT, TrainConfig, TrainResult
+from .engine import WarmupStepDecay, build_optimizer, build_scheduler, train
+from .model import apply_freeze, build_model, load_init
+from .ps import TrainingStep, evaluate, gather_targets, sample_pixels  # registers the "ps" task
 from .losses import NORMAL_SCALES, normal_mse_loss
 from .tasks import Task, get_task, list_tasks, register_task
 from .geometry import GEOMETRY_TASK, GeometryPretrainer  # registers the "geometry" task

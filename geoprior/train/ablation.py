@@ -31,11 +31,14 @@ from geoprior.checkpoint import read_state_dict
 from geoprior.eval.metrics import gt_valid_mask
 from geoprior.eval.runner import evaluate_object, find_objects, k_label
 from geoprior.io.objects import PSObject, read_object
+from geoprior.models import GeoUniPS
+from geoprior.predict import Predictor
 
-from .loop import CHECKPOINT_FORMAT, TrainConfig, _load_model_state, load_init
+from .config import CHECKPOINT_FORMAT, TrainConfig
+from .model import load_init, load_model_state
 from .tasks import get_task
 
-__all__ = ["HELD_OUT_PIXEL_SAMPLES", "WOODHAM", "evaluate_runs", "format_table", "load_run", "main"]
+__all__ = ["HELD_OUT_PIXEL_SAMPLES", "WOODHAM", "evaluate_runs", "format_table", "load_run"]
 
 #: The decoder chunk of the held-out protocol, for every run alike (the official default).
 HELD_OUT_PIXEL_SAMPLES = 10000
@@ -69,14 +72,12 @@ def load_run(run_dir: str | Path) -> tuple[nn.Module, TrainConfig, str]:
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         if ckpt.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{ckpt_path}: not a geoprior training checkpoint")
-        _load_model_state(model, ckpt["model"], source=str(ckpt_path))
+        load_model_state(model, ckpt["model"], source=str(ckpt_path))
         note = f"step {ckpt['step']} of {cfg.steps}"
     return model.eval(), cfg, note
 
 
 def _load_shipped(path: Path) -> tuple[nn.Module, TrainConfig, str]:
-    from geoprior.models import GeoUniPS
-
     sidecar = path.with_suffix(".json")
     if not path.is_file() or not sidecar.is_file():
         raise FileNotFoundError(f"{path}: weights or their sidecar {sidecar.name} missing")
@@ -101,8 +102,6 @@ def evaluate_runs(tests: Sequence[str | Path], runs: Sequence[tuple[str, str | P
                   seed: int = 0) -> dict[str, Any]:
     """{"ks", "tests", "runs": {label: {"note", "by_test": {test: {"K=k": MAE}}, "mean": {"K=k": MAE}}}}; the
     mean is over all scenes of all test folders (K above a scene's image count uses all its images)."""
-    from geoprior.predict import Predictor
-
     objects = {str(t): [_object_with_gt_mask(read_object(f)) for f in find_objects(t)] for t in tests}
     out: dict[str, Any] = {"ks": list(ks), "tests": {t: len(o) for t, o in objects.items()}, "runs": {}}
     for label, run_dir in runs:

@@ -12,15 +12,19 @@ import os
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from torch import Tensor
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
-if TYPE_CHECKING:
-    from .loop import TrainConfig
+from geoprior.data import SceneDataset, find_scenes
+from geoprior.models import get_config
+
+from .config import TrainConfig
+from .model import apply_freeze
+from .tasks import get_task
 
 __all__ = ["StepMemory", "available_memory", "dense_example_step", "estimate_step_memory", "example_inputs",
            "peak_bytes", "resolution_warning", "step_cost_report", "training_image_size"]
@@ -100,9 +104,6 @@ def estimate_step_memory(cfg: TrainConfig, image_size: int) -> StepMemory:
     It runs the task's own model, step module and ``example_step`` (``cfg.task``; :func:`dense_example_step`
     when it has none). Activations are counted in float32 (under ``precision="bf16"`` autocast holds less).
     The global RNGs are left untouched."""
-    from .loop import apply_freeze  # cost.py is imported by loop.py
-    from .tasks import get_task
-
     task = get_task(cfg.task)
     with torch.random.fork_rng(devices=[]), torch.device("meta"):
         model = task.build_model(cfg)
@@ -137,8 +138,6 @@ def available_memory(device: torch.device) -> int | None:
 def resolution_warning(cfg: TrainConfig, image_size: int) -> str | None:
     """A warning when the preset's encoder works at ``UPSAMPLING_WARN`` x the data's side or more (None if not):
     every image is upsampled and a step costs what it costs on scenes of the encoder's size."""
-    from geoprior.models import get_config
-
     config = get_config(cfg.preset)
     ratio = config.encoder_resolution / image_size
     if ratio < UPSAMPLING_WARN:
@@ -155,8 +154,6 @@ def training_image_size(cfg: TrainConfig) -> int:
     """Side S of the square training images: ``cfg.image_size``, else that of the first scene (its crop)."""
     if cfg.image_size is not None:
         return int(cfg.image_size)
-    from geoprior.data import SceneDataset, find_scenes
-
     first = find_scenes(cfg.data[0], cfg.layout)[:1]  # type: ignore[arg-type]
     sample = SceneDataset(first, num_images=1, augment=False, normalisation="max", seed=cfg.seed)[0]
     return int(sample["images"].shape[-1])
@@ -173,8 +170,6 @@ def step_cost_report(cfg: TrainConfig, device: torch.device) -> tuple[list[str],
         memory = estimate_step_memory(cfg, size)
     except Exception as err:  # noqa: BLE001 -- an estimate must never stop a run
         return warnings, [f"could not estimate the memory of a step ({type(err).__name__}: {err})"]
-    from .tasks import get_task
-
     samples = f", {cfg.pixel_samples} pixel samples" if get_task(cfg.task).samples_pixels else ""
     notes = [f"estimated memory per step and process ({cfg.task} task, batch {cfg.batch_size}, up to "
              f"{cfg.num_images[1]} images of {size}x{size}{samples}, preset {cfg.preset}): {memory.describe()}; "

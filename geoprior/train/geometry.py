@@ -31,14 +31,14 @@ from geoprior.eval.metrics import mean_angular_error
 from geoprior.models import get_config
 from geoprior.models.geounips import encoder_input
 
-from .loop import TrainConfig, TrainingStep, _datasets
+from .config import TrainConfig
+from .datasets import build_datasets
+from .model import GEOMETRY_TASK_PREFIX as TASK_PREFIX
+from .ps import TrainingStep
 from .tasks import Task, register_task
 
 __all__ = ["GEOMETRY_TASK", "GeometryPretrainer", "affine_invariant_depth_loss", "backbone_state",
            "geometry_losses", "set_normal_error"]
-
-#: Prefix of the task's projector and head in ``backbone.safetensors`` (ignored when it initialises GeoUniPS).
-TASK_PREFIX = "geometry_task."
 
 
 class GeometryPretrainer(nn.Module):
@@ -159,5 +159,5 @@ def _step_module(model: nn.Module, frozen: Sequence[nn.Module]) -> nn.Module:
 
 
 GEOMETRY_TASK: Task = register_task(Task(
-    "geometry", _build, lambda cfg: _datasets(cfg, maps=("depth",)), _step_module, geometry_losses, _evaluate,
+    "geometry", _build, lambda cfg: build_datasets(cfg, maps=("depth",)), _step_module, geometry_losses, _evaluate,
     _export))

@@ -1,0 +1,151 @@
+"""The model a run trains: built from its preset, initialised from a weight file, partly frozen; its state saved
+without the frozen weights and loaded back."""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from geoprior.branches import MoGeBackbone
+from geoprior.checkpoint import (
+    CheckpointError,
+    filter_geounips_official,
+    filter_moge_backbone,
+    filter_vggt_1b,
+    load_strict,
+    moge_file_version,
+    read_state_dict,
+)
+from geoprior.models import GeoUniPS, get_config
+
+from .config import CHECKPOINT_FORMAT, TrainConfig
+
+__all__ = ["GEOMETRY_TASK_PREFIX", "apply_freeze", "build_model", "load_init", "load_model_state", "model_state"]
+
+_logger = logging.getLogger(__name__)
+
+#: Prefix of the geometry task's projector and head in its ``backbone.safetensors`` (:mod:`geoprior.train.geometry`).
+GEOMETRY_TASK_PREFIX = "geometry_task."
+_FREEZE_ALIASES: dict[str, tuple[str, ...]] = {"none": (), "encoder": ("geometry", "light")}
+
+
+def build_model(cfg: TrainConfig) -> GeoUniPS:
+    """Fresh GeoUniPS of ``cfg.preset`` (decoder dropout replaced by ``cfg.dropout`` when given), running at
+    ``cfg.precision``."""
+    config = get_config(cfg.preset)
+    if cfg.dropout is not None:
+        config = dataclasses.replace(config, decoder=dataclasses.replace(config.decoder, dropout=cfg.dropout))
+    model = GeoUniPS(config)
+    model.precision = cfg.precision
+    return model
+
+
+def _frozen_parameter_names(model: nn.Module) -> set[str]:
+    return {name for name, p in model.named_parameters() if not p.requires_grad}
+
+
+def model_state(model: nn.Module, *, include_frozen: bool) -> dict[str, Tensor]:
+    """state_dict (official names) without the frozen parameters unless ``include_frozen``."""
+    state = model.state_dict()
+    if include_frozen:
+        return state
+    frozen = {p.data_ptr() for p in model.parameters() if not p.requires_grad and p.numel()}
+    return {k: v for k, v in state.items() if v.data_ptr() not in frozen or not v.numel()}
+
+
+def load_model_state(model: nn.Module, state: Mapping[str, Tensor], *, source: str) -> None:
+    """Load a checkpoint's model state; only frozen parameters may be missing (they are not saved by default)."""
+    result = model.load_state_dict(dict(state), strict=False)
+    frozen = _frozen_parameter_names(model)
+    missing = [k for k in result.missing_keys if k not in frozen]
+    if missing or result.unexpected_keys:
+        raise CheckpointError(f"{source}: {len(missing)} missing (e.g. {missing[:3]}), "
+                              f"{len(result.unexpected_keys)} unexpected (e.g. {result.unexpected_keys[:3]}) keys")
+
+
+def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> None:
+    """Initialise ``model`` from a weight file, strictly.
+
+    Official ``ckpt.pytmodel`` or our ``.safetensors`` (whole model), a VGGT-1B ``model.pt`` (geometry backbone
+    only), or a training checkpoint of ours that holds every tensor (``save_frozen``). ``projector``: the file is
+    a geometry-task ``backbone.safetensors``; also load its pretrained projector into ``model.geometry.projector``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"init checkpoint not found: {path}")
+    if projector and path.suffix in (".pt", ".pth"):
+        raise CheckpointError(f"{path}: init_projector needs a geometry-task backbone.safetensors "
+                              "(geoprior train --task geometry), not a .pt file")
+    if path.suffix in (".pt", ".pth"):
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(obj, Mapping) and "model_config" in obj and isinstance(obj.get("model"), Mapping):
+            _init_from_moge(model, obj["model"], path)
+            return
+        if isinstance(obj, Mapping) and obj.get("format") == CHECKPOINT_FORMAT:
+            load_strict(model, obj["model"], source=f"{path} (a checkpoint without frozen weights cannot "
+                                                    "initialise a model: use the run's model.safetensors)")
+            _logger.info("initialised from training checkpoint %s (step %d)", path, obj["step"])
+            return
+    state = read_state_dict(path)
+    if "aggregator.camera_token" in state and not any(k.startswith("glc_upsample.") for k in state):
+        if model.geometry is None:
+            raise CheckpointError(f"{path}: VGGT weights, but preset has no geometry branch")
+        load_strict(model.geometry.backbone, filter_vggt_1b(state), source=str(path))
+        _logger.info("geometry backbone initialised from VGGT weights %s", path)
+        if projector:
+            _init_projector(model, state, path)
+        return
+    if projector:
+        raise CheckpointError(f"{path}: init_projector needs a geometry-task backbone.safetensors "
+                              "(geoprior train --task geometry), not a whole model")
+    load_strict(model, filter_geounips_official(state), source=str(path))
+    _logger.info("initialised from %s", path)
+
+
+def _init_projector(model: GeoUniPS, state: Mapping[str, Tensor], path: Path) -> None:
+    """The geometry task's pretrained projector (``geometry_task.projector.*``) into the geometry branch."""
+    prefix = f"{GEOMETRY_TASK_PREFIX}projector."
+    projector_state = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+    if not projector_state:
+        raise CheckpointError(f"{path}: no '{prefix}*' tensors (VGGT's own weights have no projector for us); "
+                              "drop init_projector or use a backbone.safetensors of geoprior train --task geometry")
+    load_strict(model.geometry.projector, projector_state, source=f"{path} ({prefix}*)")
+    _logger.info("geometry projector initialised from %s", path)
+
+
+def _init_from_moge(model: GeoUniPS, state: Mapping[str, Tensor], path: Path) -> None:
+    """A MoGe ``model.pt``: its DINOv2 tensors into a MoGe geometry backbone (strict), nothing else."""
+    backbone = model.geometry.backbone if model.geometry is not None else None
+    if not isinstance(backbone, MoGeBackbone):
+        raise CheckpointError(f"{path}: MoGe weights, but the preset's geometry branch is not a MoGe backbone "
+                              "(use a *_moge preset)")
+    version = moge_file_version(state, source=str(path))
+    load_strict(backbone.backbone, filter_moge_backbone(state, version), source=str(path))
+    _logger.info("geometry backbone initialised from MoGe-%d weights %s", version, path)
+
+
+def apply_freeze(model: GeoUniPS, names: Sequence[str]) -> list[nn.Module]:
+    """Freeze submodules by name ("encoder" = both branches; "none" = nothing extra) -> the frozen modules.
+
+    The geometry backbone is always frozen by the model itself. Raises ValueError for an unknown name or when
+    nothing trainable is left.
+    """
+    frozen: list[nn.Module] = []
+    for name in names:
+        for target in _FREEZE_ALIASES.get(name, (name,)):
+            try:
+                module = model.get_submodule(target)
+            except AttributeError:
+                module = None
+            if module is None:
+                raise ValueError(f"cannot freeze {name!r}: {type(model).__name__} has no submodule {target!r} "
+                                 "(try encoder, geometry, light, light.projector, geometry.projector, decoder)")
+            module.requires_grad_(False)
+            frozen.append(module)
+    if not any(p.requires_grad for p in model.parameters()):
+        raise ValueError(f"freeze={list(names)} leaves no trainable parameter")
+    return frozen
