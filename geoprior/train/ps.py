@@ -63,7 +63,7 @@ class TrainingStep(nn.Module):
 
     def forward(self, images: Tensor, mask: Tensor, pixel_ids: Tensor) -> dict[str, Tensor]:
         glc = self.model.encode(images, mask)  # [G, K, C, g, g]; float32 under every named precision
-        return self.model.decode_pixels(glc, images, pixel_ids)  # the square S×S grid is the decoder's
+        return self.model.decode_pixels(glc, images, pixel_ids)  # decoder grid: the S×S images themselves
 
 
 def _pixel_ids(batch: Mapping[str, Any], num_pixels: int) -> Tensor:
