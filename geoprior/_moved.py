@@ -32,6 +32,8 @@ MOVED: dict[str, str | tuple[str, ...]] = {
     "geoprior.surface.cli": "geoprior.cli.integrate",
     "geoprior.render.cli": "geoprior.cli.render",
     "geoprior.train.cli": "geoprior.cli.train",
+    "geoprior.train.loop": ("geoprior.train.config", "geoprior.train.model", "geoprior.train.ps",
+                            "geoprior.train.engine"),
 }
 
 

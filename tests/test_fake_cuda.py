@@ -22,7 +22,7 @@ import geoprior.train.ps as train_ps
 from geoprior import GeoUniPS
 from geoprior.decoder import split_into_chunks
 from geoprior.predict import Predictor
-from geoprior.train.loop import (
+from geoprior.train import (
     TrainConfig,
     TrainingStep,
     build_optimizer,

@@ -14,10 +14,10 @@ from test_train_loaders import write_perp_scenes
 from test_train_loop import preserved_global_state
 
 from geoprior.checkpoint import read_state_dict
+from geoprior.cli.train import config_from_args, register
 from geoprior.models import GeoUniPS
 from geoprior.train import GeometryPretrainer, TrainConfig, get_task, list_tasks, train
 from geoprior.train.ablation import evaluate_runs, format_table, load_run
-from geoprior.cli.train import config_from_args, register
 from geoprior.train.geometry import affine_invariant_depth_loss, backbone_state
 
 

@@ -13,6 +13,7 @@ import pytest
 import torch
 from test_train_loaders import write_perp_scenes
 
+from geoprior.cli.train import config_from_args, register
 from geoprior.data import PSPerpDataset, SceneBatchSampler, collate_scenes
 from geoprior.models import GeoUniPS
 from geoprior.train import (
@@ -29,7 +30,6 @@ from geoprior.train import (
     sample_pixels,
     train,
 )
-from geoprior.cli.train import config_from_args, register
 
 
 @contextlib.contextmanager
@@ -172,7 +172,8 @@ def test_run_writes_metrics_checkpoint_and_weights(finished_run) -> None:
     assert [("val_mae" in r) for r in records] == [False, True, False, True]
     # seed 7: measured 51.8 -> 47.0 deg (steps 2, 4); other seeds land far away (8: 80.3, 9: 104.0 at step 4),
     # so the band (twice the step-to-step change) pins this run without depending on float summation order
-    assert records[1]["val_mae"] == pytest.approx(51.8, abs=10) and records[-1]["val_mae"] == pytest.approx(47.0, abs=10)
+    assert records[1]["val_mae"] == pytest.approx(51.8, abs=10)
+    assert records[-1]["val_mae"] == pytest.approx(47.0, abs=10)
     assert 3 <= records[0]["num_images"] <= 6
     assert records[0]["lr"] < records[1]["lr"] == pytest.approx(1e-4)  # warm-up over the 2-step epoch
     ckpt = torch.load(run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
@@ -273,17 +274,3 @@ def test_continuing_a_finished_run_keeps_its_weights_and_records_the_new_setting
     assert result.step == 6 and (run / "model_step4.safetensors").read_bytes() == step4
     assert (run / "model.safetensors").read_bytes() != step4 and load_run(run)[2] == "final"
 
-
-def test_the_deprecated_loop_module_warns_and_re_exports_the_training_api(monkeypatch: pytest.MonkeyPatch) -> None:
-    import importlib
-    import sys
-
-    import geoprior.train as api
-
-    monkeypatch.delitem(sys.modules, "geoprior.train.loop", raising=False)
-    with pytest.warns(DeprecationWarning, match="geoprior.train.loop is deprecated"):
-        loop = importlib.import_module("geoprior.train.loop")
-    for name in ("TrainConfig", "TrainResult", "TrainingStep", "train", "build_model", "load_init", "apply_freeze",
-                 "evaluate", "sample_pixels", "gather_targets", "build_optimizer", "build_scheduler"):
-        assert getattr(loop, name) is getattr(api, name), name
-    assert loop.PS_TASK is api.get_task("ps")

@@ -165,7 +165,8 @@ def test_resuming_is_decided_from_what_every_rank_sees(tmp_path: Path, monkeypat
     monkeypatch.setattr(run_state.dist, "all_gather_object", gather)
     with pytest.raises(RuntimeError, match=r"not to rank\(s\) \[1\].*shares"):
         run_state.decide_resume(cfg, proc)
-    monkeypatch.setattr(run_state.dist, "all_gather_object", lambda out, value: out.__setitem__(slice(None), [value] * 2))
+    monkeypatch.setattr(run_state.dist, "all_gather_object",
+                        lambda out, value: out.__setitem__(slice(None), [value] * 2))
     assert run_state.decide_resume(cfg, proc) is True
     with pytest.raises(FileExistsError, match="resume"):
         run_state.decide_resume(TrainConfig(data=(str(tmp_path),), out=str(tmp_path / "run")), proc)

@@ -65,7 +65,9 @@ class PixelDecoder(nn.Module):
     rows_per_batch: int = 4096
 
     def _per_pixel(self, glc: Tensor, observations: Tensor) -> tuple[Tensor | None, Tensor]:
-        """Set attention over the K images of each pixel, both passes. [M, K, C] -> ([M, D] base | None, [M, D] fine)."""
+        """Set attention over the K images of each pixel, both passes.
+
+        [M, K, C] -> ([M, D] base | None, [M, D] fine)."""
         base = self.glc_aggregation_base(self.glc_upsample_base(glc)) if self.dual else None
         e = self.img_embedding(observations)
         up = self.glc_upsample(torch.cat((e, glc), dim=-1))
@@ -156,5 +158,6 @@ class PixelDecoder(nn.Module):
                 parts = split_into_chunks(masked_indices(mask[b, 0]), pixel_samples, generator)
             for ids in parts:
                 if len(ids):
-                    normals[b, ids] = self.decode_pixels(glc[b], images[b], ids, precision=precision)["normal"].to(normals.dtype)
+                    out = self.decode_pixels(glc[b], images[b], ids, precision=precision)
+                    normals[b, ids] = out["normal"].to(normals.dtype)
         return normals.permute(0, 2, 1).reshape(B, 3, H, W)

@@ -12,8 +12,8 @@ from torch import Tensor, nn
 from ..branches import GeometryBranch, LightBranch
 from ..checkpoint import CheckpointError, check_state_dict, load_strict
 from ..config import GeoUniPSConfig, InferenceDefaults
-from ..decoder.context import build_glc, smooth_glc, smoothing_kernel_size
 from ..decoder import PixelDecoder
+from ..decoder.context import build_glc, smooth_glc, smoothing_kernel_size
 from ..precision import PrecisionLike, PrecisionPolicy, at_least_float32
 from ..presets import get_config, list_presets
 from .sidecar import Problems, closest_preset, problem_summary, read_geounips_state_dict, read_sidecar

@@ -2,11 +2,11 @@
 tasks (photometric stereo; the geometry pretraining of :mod:`geoprior.train.geometry`)."""
 from .config import CHECKPOINT_FORMAT, TrainConfig, TrainResult
 from .engine import WarmupStepDecay, build_optimizer, build_scheduler, train
+from .geometry import GEOMETRY_TASK, GeometryPretrainer  # registers the "geometry" task
+from .losses import NORMAL_SCALES, normal_mse_loss
 from .model import apply_freeze, build_model, load_init
 from .ps import TrainingStep, evaluate, gather_targets, sample_pixels  # registers the "ps" task
-from .losses import NORMAL_SCALES, normal_mse_loss
 from .tasks import Task, get_task, list_tasks, register_task
-from .geometry import GEOMETRY_TASK, GeometryPretrainer  # registers the "geometry" task
 
 __all__ = [
     "CHECKPOINT_FORMAT", "NORMAL_SCALES", "TrainConfig", "TrainResult", "TrainingStep", "WarmupStepDecay",

@@ -11,16 +11,11 @@ import torch
 from torch import Tensor, nn
 
 from geoprior.branches import MoGeBackbone
-from geoprior.checkpoint import (
-    CheckpointError,
-    filter_geounips_official,
-    filter_moge_backbone,
-    filter_vggt_1b,
-    load_strict,
-    moge_file_version,
-    read_state_dict,
-)
+from geoprior.branches.aggregator import filter_vggt_1b
+from geoprior.branches.moge import filter_moge_backbone, moge_file_version
+from geoprior.checkpoint import CheckpointError, load_strict, read_state_dict
 from geoprior.models import GeoUniPS, get_config
+from geoprior.models.sidecar import filter_geounips_official
 
 from .config import CHECKPOINT_FORMAT, TrainConfig
 
