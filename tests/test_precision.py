@@ -10,7 +10,7 @@ from geoprior.cli import DEMO_WEIGHTS, build_parser
 from geoprior.precision import PrecisionPolicy, default_precision, resolve_precision
 from geoprior.predict import Predictor
 from geoprior.render.blob import render_blob
-from geoprior.train.loop import TrainConfig, build_model
+from geoprior.train import TrainConfig, build_model
 
 
 def test_named_policies_and_errors():
