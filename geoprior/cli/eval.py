@@ -42,6 +42,35 @@ __all__ = ["register"]
 
 _logger = logging.getLogger("geoprior.cli")
 
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``eval`` to the ``geoprior`` command line."""
+    e = subparsers.add_parser("eval", help="per-object MAE table over a dataset")
+    e.add_argument("dataset", help="folder of object folders (or one object)")
+    e.add_argument("--method", choices=("geounips", "woodham", "vggt-depth", "moge-normal"), required=True,
+                   help="vggt-depth / moge-normal: the geometry prior alone (VGGT's depth -> normals; MoGe's heads)")
+    model_options(e, multi_seed=True)
+    prior = e.add_argument_group("geometry priors alone (vggt-depth, moge-normal)")
+    prior.add_argument("--vggt", help="VGGT model.pt holding aggregator.*, depth_head.*, camera_head.*")
+    prior.add_argument("--vggt-config", choices=("1b", "tiny"), default="1b",
+                       help="VGGT sizes: 1b (VGGT-1B) or tiny (the vggt_depth_tiny test fixture)")
+    prior.add_argument("--focal", type=float, default=None,
+                       help="vggt-depth: focal length in pixels of the original images (default: VGGT's own FoV)")
+    prior.add_argument("--moge", help="MoGe model.pt ({'model_config', 'model'}; MoGe-1 or MoGe-2)")
+    prior.add_argument("--moge-sizes", help="DIM,DEPTH,HEADS of a non-standard MoGe ViT (test files)")
+    prior.add_argument("--prior-resolution", type=positive_int, default=518,
+                       help="square input of the prior, a multiple of 14 (default 518, what both were trained at)")
+    shading_option(e)
+    e.add_argument("--k", type=k_list, default=[None], help="image counts, e.g. 1,4,16,all (default all)")
+    e.add_argument("--table", choices=("markdown", "csv"), default="markdown", help="printed table format")
+    e.add_argument("--json", help="write the summary as JSON")
+    e.add_argument("--csv", help="write the table as CSV")
+    e.add_argument("--records", metavar="DIR",
+                   help="keep each object's runs here as DIR/<object>.json; a rerun keeps complete ones (resumable)")
+    e.add_argument("--overwrite", action="store_true",
+                   help="replace existing --json / --csv files and recompute the records kept in --records")
+    e.set_defaults(func=_cmd_eval)
+
+
 _PRIOR_METHODS = ("vggt-depth", "moge-normal")
 
 
@@ -160,32 +189,3 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if failures:
         failure_summary("eval", failures, len(records), "run")
     return 1 if failures else 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``eval`` to the ``geoprior`` command line."""
-    e = subparsers.add_parser("eval", help="per-object MAE table over a dataset")
-    e.add_argument("dataset", help="folder of object folders (or one object)")
-    e.add_argument("--method", choices=("geounips", "woodham", "vggt-depth", "moge-normal"), required=True,
-                   help="vggt-depth / moge-normal: the geometry prior alone (VGGT's depth -> normals; MoGe's heads)")
-    model_options(e, multi_seed=True)
-    prior = e.add_argument_group("geometry priors alone (vggt-depth, moge-normal)")
-    prior.add_argument("--vggt", help="VGGT model.pt holding aggregator.*, depth_head.*, camera_head.*")
-    prior.add_argument("--vggt-config", choices=("1b", "tiny"), default="1b",
-                       help="VGGT sizes: 1b (VGGT-1B) or tiny (the vggt_depth_tiny test fixture)")
-    prior.add_argument("--focal", type=float, default=None,
-                       help="vggt-depth: focal length in pixels of the original images (default: VGGT's own FoV)")
-    prior.add_argument("--moge", help="MoGe model.pt ({'model_config', 'model'}; MoGe-1 or MoGe-2)")
-    prior.add_argument("--moge-sizes", help="DIM,DEPTH,HEADS of a non-standard MoGe ViT (test files)")
-    prior.add_argument("--prior-resolution", type=positive_int, default=518,
-                       help="square input of the prior, a multiple of 14 (default 518, what both were trained at)")
-    shading_option(e)
-    e.add_argument("--k", type=k_list, default=[None], help="image counts, e.g. 1,4,16,all (default all)")
-    e.add_argument("--table", choices=("markdown", "csv"), default="markdown", help="printed table format")
-    e.add_argument("--json", help="write the summary as JSON")
-    e.add_argument("--csv", help="write the table as CSV")
-    e.add_argument("--records", metavar="DIR",
-                   help="keep each object's runs here as DIR/<object>.json; a rerun keeps complete ones (resumable)")
-    e.add_argument("--overwrite", action="store_true",
-                   help="replace existing --json / --csv files and recompute the records kept in --records")
-    e.set_defaults(func=_cmd_eval)

@@ -16,6 +16,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from geoprior.registry import Registry
+
 __all__ = ["Task", "get_task", "list_tasks", "register_task"]
 
 
@@ -45,24 +47,19 @@ class Task:
     samples_pixels: bool = False
 
 
-_TASKS: dict[str, Task] = {}
+_TASKS: Registry[Task] = Registry("training task")
 
 
 def register_task(task: Task) -> Task:
     """Add ``task`` under ``task.name`` (ValueError if the name is taken)."""
-    if task.name in _TASKS:
-        raise ValueError(f"training task {task.name!r} is already registered")
-    _TASKS[task.name] = task
-    return task
+    return _TASKS.add(task.name, task)
 
 
 def get_task(name: str) -> Task:
     """The task registered as ``name`` (ValueError naming the known ones otherwise)."""
-    try:
-        return _TASKS[name]
-    except KeyError:
-        raise ValueError(f"unknown training task {name!r}; known: {', '.join(list_tasks())}") from None
+    return _TASKS.get(name)
 
 
 def list_tasks() -> list[str]:
-    return sorted(_TASKS)
+    """The registered task names, sorted."""
+    return _TASKS.names()
