@@ -13,7 +13,7 @@ been read once (a forward reads them all), so memory-mapped weights count. Cases
     python benchmarks/load.py --preset paper --formats safetensors --cases meta,meta_bf16   # 5.1 GB
     python benchmarks/load.py --json out.json        # also write the rows
 
-Not a test: pytest never collects this folder (tests/test_load_memory.py runs it on "mid" and checks bands).
+Not a test: pytest never collects this folder (tests/test_checkpoint_memory.py runs it on "mid" and checks bands).
 """
 from __future__ import annotations
 

@@ -16,7 +16,8 @@
 # go under $RUNS (default ./demo_runs, git-ignored). Environment: PY (python, default: python on PATH), RUNS,
 # STEPS (PS steps of each ablation), PRE_STEPS (geometry pretraining steps), THREADS (torch threads per process:
 # 1 by default, since on a loaded 2-core machine two OpenMP threads per process ran 10x slower than one),
-# TRAIN_SCENES / TEST_SCENES (per camera type).
+# TRAIN_SCENES / TEST_SCENES (per camera type), KS (the image counts the tables score, default 1,2,4,8,16),
+# ESTIMATE (0: skip each training run's memory estimate before its first step; default 1).
 set -euo pipefail
 
 PY=${PY:-python}
@@ -27,6 +28,10 @@ CAPTURE_STEPS=${CAPTURE_STEPS:-2400}
 THREADS=${THREADS:-1}
 TRAIN_SCENES=${TRAIN_SCENES:-128}
 TEST_SCENES=${TEST_SCENES:-20}
+KS=${KS:-1,2,4,8,16}
+ESTIMATE=${ESTIMATE:-1}
+NO_ESTIMATE=()
+if [ "$ESTIMATE" = 0 ]; then NO_ESTIMATE=(--no-estimate); fi
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$THREADS}
 RUN="nice -n 19 $PY -m geoprior"
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -62,13 +67,13 @@ CAPTURE_DATA=(--data "$RUNS/data/train_cap_persp" --data "$RUNS/data/train_cap_o
 # One PS budget for all three ablations (same data, steps, batch, pixels, schedule, seed).
 PS=(--steps "$STEPS" --batch-size 4 --image-size 64 --pixel-samples 512 --lr 4e-4 --decay-every 8 --lr-decay 0.8
     --warmup-epochs 1 --num-images 1-8 --val-every 250 --ckpt-every 50 --max-val-scenes 8 --workers 0
-    --threads "$THREADS" --seed 0 --no-progress --resume)
+    --threads "$THREADS" --seed 0 --no-progress --resume ${NO_ESTIMATE[@]+"${NO_ESTIMATE[@]}"})
 
 pretrain() {  # geometry task: depth + normals from 1-4 images under uncontrolled light; backbone saved VGGT-style
   $RUN train --task geometry "${DATA[@]}" --preset demo --out "$RUNS/pretrain" --steps "$PRE_STEPS" \
     --batch-size 8 --image-size 64 --num-images 1-4 --lr 1e-3 --decay-every 8 --lr-decay 0.8 --warmup-epochs 1 \
     --val-every 250 --ckpt-every 50 --max-val-scenes 8 --workers 0 --threads "$THREADS" --seed 0 --no-progress \
-    --resume
+    --resume ${NO_ESTIMATE[@]+"${NO_ESTIMATE[@]}"}
 }
 
 light() { $RUN train "${DATA[@]}" --preset demo_light_only --out "$RUNS/light_only" "${PS[@]}"; }
@@ -99,7 +104,7 @@ eval() {  # Table 4 in miniature -> $RUNS/table4.md (and .json)
   nice -n 19 $PY -m geoprior.train.ablation --test "$RUNS/data/test_persp" --test "$RUNS/data/test_ortho" \
     --run "light only=$RUNS/light_only" --run "dual, random frozen prior=$RUNS/dual_random" \
     --run "dual, pretrained frozen prior=$RUNS/dual_prior" \
-    --run "shipped demo model today=$REPO/geoprior/weights/demo.safetensors" --k 1,2,4,8,16 \
+    --run "shipped demo model today=$REPO/geoprior/weights/demo.safetensors" --k "$KS" \
     --threads "$THREADS" --out "$RUNS/table4"
 }
 
@@ -108,9 +113,9 @@ eval_capture() {  # the runs and least squares on the capture-like held-out scen
   nice -n 19 $PY -m geoprior.train.ablation --test "$d/test_cap_persp" --test "$d/test_cap_ortho" --test "$d/test_dir_ortho" \
     --run "light only=$RUNS/light_only" --run "dual, random frozen prior=$RUNS/dual_random" \
     --run "dual, pretrained frozen prior=$RUNS/dual_prior" --run "the same + capture-like data=$RUNS/dual_prior_capture" \
-    --k 1,2,4,8,16 --threads "$THREADS" --out "$RUNS/table_capture"
+    --k "$KS" --threads "$THREADS" --out "$RUNS/table_capture"
   nice -n 19 $PY -m geoprior.train.ablation --test "$d/test_dir_ortho" --run "least squares (calibrated)=woodham" \
-    --k 1,2,4,8,16 --threads "$THREADS" --out "$RUNS/table_capture_woodham"
+    --k "$KS" --threads "$THREADS" --out "$RUNS/table_capture_woodham"
 }
 
 ship() {  # copy dual_prior into geoprior/weights/ only if the table says it is best (else say why and stop)

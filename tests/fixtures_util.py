@@ -5,6 +5,8 @@ import json
 import os
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -84,3 +86,12 @@ def aggregator_from_fixture(c: dict):
         tokenizer_heads=pe.get("num_heads"), patch_size=c["patch_size"], img_size=c["img_size"],
         qk_norm=c["qk_norm"], rope_freq=c["rope_freq"],
     )
+
+
+def fixture_frames(folder, tag, H, W, S):
+    imgs = []
+    for s in range(S):
+        bgr = cv2.imread(str(folder / f"{tag}_{H}x{W}_frame{s}.png"), cv2.IMREAD_COLOR)
+        imgs.append(torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255).permute(2, 0, 1))
+    return torch.stack(imgs)[None]
+

@@ -17,8 +17,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import FAST, run_cli, save_micro_checkpoint, sphere_normals, write_sphere_object
 
-from geoprior.cli import build_parser, default_checkpoint, main
+from geoprior.cli import build_parser, default_checkpoint
 from geoprior.config import InferenceDefaults
 from geoprior.eval.runner import (
     evaluate_dataset,
@@ -26,68 +27,10 @@ from geoprior.eval.runner import (
     records_to_json,
     records_to_table,
 )
-from geoprior.io.images import read_normal_map, write_normal_png
+from geoprior.io.images import read_normal_map
 from geoprior.models import GeoUniPS
 
 REPO = Path(__file__).resolve().parents[1]
-
-#: Small-model flags shared by every network run in these tests.
-FAST = ["--preset", "micro", "--tile-size", "32", "--max-res", "32", "--pixel-samples", "2048", "--device", "cpu"]
-
-LIGHTS = np.array([[0.0, 0.0, 1.0], [0.4, 0.0, 0.92], [-0.4, 0.0, 0.92], [0.0, 0.4, 0.92], [0.0, -0.4, 0.92],
-                   [0.3, 0.3, 0.9]])
-
-
-def sphere_normals(height: int = 48, width: int = 56, radius: float = 14.0) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals [H, W, 3] of a centred sphere (x right, y up, z toward the camera) and its mask [H, W]."""
-    rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
-    x = (cols - (width - 1) / 2) / radius
-    y = -(rows - (height - 1) / 2) / radius
-    r2 = x**2 + y**2
-    mask = r2 < 1.0
-    normals = np.zeros((height, width, 3))
-    normals[mask] = np.stack([x[mask], y[mask], np.sqrt(1 - r2[mask])], axis=1)
-    return normals.astype(np.float32), mask
-
-
-def write_sphere_object(folder: Path, *, bits: int = 8, num_images: int = 6, size: tuple[int, int] = (48, 56),
-                        gt: bool = True, lights: bool = True, mask: bool = True) -> Path:
-    """A Lambertian sphere in the official layout: L01.png ..., mask.png, gt_normal.png, light_directions.txt."""
-    folder.mkdir(parents=True, exist_ok=True)
-    normals, object_mask = sphere_normals(*size)
-    dirs = LIGHTS[:num_images] / np.linalg.norm(LIGHTS[:num_images], axis=1, keepdims=True)
-    top = 2**bits - 1
-    for k, light in enumerate(dirs):
-        shading = np.clip(normals @ light, 0, 1) * 0.8 * object_mask
-        colour = np.stack([shading, 0.9 * shading, 0.8 * shading], axis=2)
-        pixels = np.rint(top * colour).astype(np.uint8 if bits == 8 else np.uint16)
-        cv2.imwrite(str(folder / f"L{k + 1:02d}.png"), pixels[:, :, ::-1])
-    if mask:
-        cv2.imwrite(str(folder / "mask.png"), np.where(object_mask, 255, 0).astype(np.uint8))
-    if gt:
-        write_normal_png(folder / "gt_normal.png", normals, 16, mask=object_mask)
-    if lights:
-        np.savetxt(folder / "light_directions.txt", dirs)
-    return folder
-
-
-def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    """(exit status, stdout, stderr) of ``geoprior argv...`` run in-process; argparse exits become statuses."""
-    try:
-        status = main([str(a) for a in argv])
-    except SystemExit as exit_:
-        status = int(exit_.code or 0)
-    captured = capsys.readouterr()
-    return status, captured.out, captured.err
-
-
-def save_micro_checkpoint(path: Path, *, prefix: str = "module.") -> Path:
-    """A micro-preset model saved like the official ``ckpt.pytmodel`` (DataParallel ``module.`` keys)."""
-    with torch.random.fork_rng(devices=[]):  # seeded weights without touching the global RNG
-        torch.manual_seed(0)
-        model = GeoUniPS.from_preset("micro")
-    torch.save({prefix + k: v for k, v in model.state_dict().items()}, path)
-    return path
 
 
 # --------------------------------------------------------------------------------------------- parser

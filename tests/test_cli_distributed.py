@@ -11,13 +11,12 @@ import contextlib
 import json
 import os
 import shutil
-import socket
 from pathlib import Path
 
 import pytest
 import torch
 import torch.multiprocessing as mp
-from test_cli import FAST, run_cli, write_sphere_object
+from helpers import FAST, free_port, run_cli, write_sphere_object
 
 import geoprior.cli
 import geoprior.cli.predict
@@ -25,12 +24,6 @@ import geoprior.eval.runner
 from geoprior.distributed import Process, gather_all, setup_process, shard
 
 WORLD = 2
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _worker(rank: int, port: int, argv: list[str], logs: str) -> None:
@@ -45,9 +38,9 @@ def _worker(rank: int, port: int, argv: list[str], logs: str) -> None:
 
 def run_ranks(tmp_path: Path, *argv: object) -> list[tuple[int, str, str]]:
     """(status, stdout, stderr) of each of 2 ranks running ``geoprior argv...``."""
-    logs = tmp_path / f"logs-{_free_port()}"
+    logs = tmp_path / f"logs-{free_port()}"
     logs.mkdir()
-    mp.start_processes(_worker, args=(_free_port(), [str(a) for a in argv], str(logs)), nprocs=WORLD, join=True,
+    mp.start_processes(_worker, args=(free_port(), [str(a) for a in argv], str(logs)), nprocs=WORLD, join=True,
                        start_method="fork")
     return [(int((logs / f"status{r}").read_text()), (logs / f"out{r}").read_text(), (logs / f"err{r}").read_text())
             for r in range(WORLD)]

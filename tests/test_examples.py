@@ -30,17 +30,20 @@ def test_finetune_example_smoke():
 def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     pytest.importorskip("mitsuba", reason="the recipe renders its data with mitsuba (pip install mitsuba)")
     runs = tmp_path / "runs"
+    # the smallest budget that runs every stage: 2-step runs on 2 + 2 scenes, one held-out scene per camera, three
+    # image counts, no memory estimate before the first step (tests/test_train_cost.py checks it)
     env = dict(os.environ, PY=sys.executable, RUNS=str(runs), TRAIN_SCENES="2", TEST_SCENES="1", STEPS="2",
-               PRE_STEPS="2", CAPTURE_STEPS="3")
-    stages = ["render", "pretrain", "prior", "light", "random", "eval",  # not "ship": it writes geoprior/weights
-              "capture", "capture_prior", "eval_capture"]
+               PRE_STEPS="2", CAPTURE_STEPS="3", KS="1,4,16", ESTIMATE="0")
+    stages = ["render", "train", "eval",  # "train": (pretrain, then prior) beside light and random, as by default;
+              "capture", "capture_prior", "eval_capture"]  # not "ship": it writes geoprior/weights
     log = subprocess.run(["bash", str(RECIPE), *stages], env=env, capture_output=True, text=True, timeout=1800)
-    assert log.returncode == 0, log.stdout[-2000:] + log.stderr[-2000:]
+    logs = "".join(p.read_text()[-1500:] for p in sorted((runs / "logs").glob("*.log")))
+    assert log.returncode == 0, log.stdout[-2000:] + log.stderr[-2000:] + logs
     assert (runs / "pretrain" / "backbone.safetensors").is_file()
     prior_config = json.loads((runs / "dual_prior" / "config.json").read_text())
     assert prior_config["init"].endswith("backbone.safetensors") and prior_config["init_projector"]
     table = json.loads((runs / "table4.json").read_text())
-    assert table["ks"] == [1, 2, 4, 8, 16] and table["tests"] == {str(runs / "data" / "test_persp"): 1,
+    assert table["ks"] == [1, 4, 16] and table["tests"] == {str(runs / "data" / "test_persp"): 1,
                                                                   str(runs / "data" / "test_ortho"): 1}
     rows = table["runs"]
     assert len(rows) == 4 and all(row["note"] == "final" or row["note"].startswith("shipped") for row in rows.values())
@@ -66,4 +69,4 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     assert len(table["tests"]) == 3 and len(table["runs"]) == 4
     assert all(row["note"] == "final" for row in table["runs"].values())
     woodham = json.loads((runs / "table_capture_woodham.json").read_text())["runs"]["least squares (calibrated)"]
-    assert set(woodham["mean"]) == {"K=4", "K=8", "K=16"}  # the scene has 16 images; K = 16 uses all of them
+    assert set(woodham["mean"]) == {"K=4", "K=16"}  # the scene has 16 images; K = 16 uses all of them

@@ -8,27 +8,11 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import SIZE, decode_exr, sphere_in
 
 from geoprior.frames import FRAMES, convert_frame, convert_normals
 from geoprior.io.images import read_normals, write_normal_exr, write_normal_npy, write_normal_png
 from geoprior.predict import Prediction
-
-SIZE, RADIUS = 40, 15.0
-
-
-def sphere_in(frame: str) -> tuple[np.ndarray, np.ndarray]:
-    """Normals [S, S, 3] float32 of one sphere written directly in ``frame``'s axes, and its mask.
-
-    Pixel (i, j) sees the point ((j - c) / r, (i - c) / r) of the unit sphere in image axes (right, down); the
-    normal points to the camera. OpenGL / DiLiGenT axes: x right, y up, z to the camera -> (a, -b, +h);
-    OpenCV axes: x right, y down, z forward -> (a, b, -h)."""
-    c = (SIZE - 1) / 2
-    b, a = np.mgrid[0:SIZE, 0:SIZE].astype(np.float32)
-    a, b = (a - c) / np.float32(RADIUS), (b - c) / np.float32(RADIUS)
-    mask = a * a + b * b < 0.95
-    h = np.sqrt(np.clip(1 - a * a - b * b, 0, None))
-    n = np.stack([a, b, -h], axis=2) if frame == "opencv" else np.stack([a, -b, h], axis=2)
-    return np.where(mask[:, :, None], n, np.float32(0)).astype(np.float32), mask
 
 
 def decode_png(path: Path) -> tuple[np.ndarray, int]:
@@ -36,14 +20,6 @@ def decode_png(path: Path) -> tuple[np.ndarray, int]:
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[:, :, ::-1]
     top = 255 if raw.dtype == np.uint8 else 65535
     return raw.astype(np.float64) / top * 2 - 1, top
-
-
-def decode_exr(path: Path) -> tuple[np.ndarray, dict]:
-    import OpenEXR
-
-    with OpenEXR.File(str(path), separate_channels=True) as exr:
-        ch = exr.channels()
-        return np.stack([np.asarray(ch[c].pixels) for c in "RGB"], axis=2), dict(exr.header())
 
 
 def test_converter_is_the_documented_rotation_for_numpy_and_torch() -> None:

@@ -87,11 +87,13 @@ def test_from_pretrained_by_repo_id_revision_and_file(cache, tmp_path):
     lay_out_cache(cache, "marcotam2002/geounips", {"ckpt.pytmodel": official})
     lay_out_cache(cache, "marcotam2002/geounips", {"sub/other.pt": official}, commit=OTHER, ref="v2")
     images, mask = torch.rand(1, 2, 3, 28, 28, generator=torch.Generator().manual_seed(0)), None
-    ref = model(images, mask, generator=1)
+    expected = model.state_dict()
     for name, kw in (("geounips", {}), ("marcotam2002/geounips", {}), ("marcotam2002/geounips@v2/sub/other.pt", {}),
                      ("marcotam2002/geounips", {"revision": "v2", "filename": "sub/other.pt"})):
         loaded = GeoUniPS.from_pretrained(name, "micro", **kw)
-        assert torch.equal(loaded(images, mask, generator=1), ref), name
+        state = loaded.state_dict()  # every tensor, exactly (a forward below shows it is the same network)
+        assert state.keys() == expected.keys() and all(torch.equal(state[k], expected[k]) for k in expected), name
+    assert torch.equal(loaded(images, mask, generator=1), model(images, mask, generator=1))
     with pytest.raises(ValueError, match="names filename"):
         resolve_weights("hf://marcotam2002/geounips/ckpt.pytmodel", filename="other.pt")
 

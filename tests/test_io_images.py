@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import angles_deg
 
 from geoprior.io import (
     read_image,
@@ -36,11 +37,6 @@ def _sphere_normals(size: int = 32) -> tuple[np.ndarray, np.ndarray]:
     mask = r2 < 0.8
     normals = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, None))], axis=-1) * mask[..., None]
     return normals.astype(np.float32), mask
-
-
-def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
 
 
 @pytest.mark.parametrize(("dtype", "bits"), [(np.uint8, 8), (np.uint16, 16)])
@@ -157,7 +153,7 @@ def test_normal_png_official_encoding(tmp_path: Path, bits: int) -> None:
     decoded = read_normal_map(path)
     assert not decoded[~mask].any()
     max_err = 0.5 if bits == 8 else 0.01  # quantisation: half a level of 2/top per component
-    assert _angles_deg(decoded[mask], normals[mask]).max() < max_err
+    assert angles_deg(decoded[mask], normals[mask]).max() < max_err
 
 
 def test_writers_refuse_to_overwrite_and_leave_no_temp_files(tmp_path: Path) -> None:

@@ -195,3 +195,16 @@ def test_the_import_reader_sees_function_level_imports_and_skips_main_blocks(tmp
                       'if __name__ == "__main__":\n    import geoprior.train\n')
     monkeypatch.setitem(MODULES, "geoprior.io.probe", source)
     assert _imports("geoprior.io.probe") == {"geoprior.cli"}
+
+
+#: The rooms a test file may be named after (``tests/test_<room>[_<subject>].py``): the package's rooms, the root
+#: modules, the adapters, the examples, and ``package`` for checks over the whole package.
+TEST_ROOMS = ("adapters", "baselines", "branches", "checkpoint", "cli", "data", "decoder", "eval", "examples",
+              "frames", "hub", "io", "layers", "models", "package", "precision", "predict", "render", "shading",
+              "surface", "train")
+
+
+def test_test_files_are_named_after_the_room_they_test() -> None:
+    wrong = [path.name for path in sorted((ROOT / "tests").glob("test_*.py"))
+             if not any(path.stem == f"test_{room}" or path.stem.startswith(f"test_{room}_") for room in TEST_ROOMS)]
+    assert not wrong, f"test files not named test_<room>[_<subject>].py: {wrong}"

@@ -13,6 +13,8 @@ import pytest
 # Bare importorskip (the module object is not needed): ruff exempts it from E402, so the imports below may follow.
 pytest.importorskip("mitsuba", reason="mitsuba is not installed (pip install mitsuba); render tests skipped")
 
+from helpers import angles_deg
+
 from geoprior.cli import main as cli_main
 from geoprior.io import read_ps_folder
 from geoprior.io.images import read_normal_map
@@ -63,11 +65,6 @@ def _interior(mask: np.ndarray) -> np.ndarray:
     return cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
 
 
-def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    cos = np.sum(a * b, axis=-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
-    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
-
-
 @pytest.mark.parametrize("focal_mm", [25.0, None], ids=["perspective", "orthographic"])
 def test_sphere_normals_match_analytic(focal_mm: float | None) -> None:
     camera = frame_camera(np.zeros(3), 1.0, (48, 48), focal_mm=focal_mm, margin=1.1)
@@ -75,7 +72,7 @@ def test_sphere_normals_match_analytic(focal_mm: float | None) -> None:
     expected, _, hit = _analytic_sphere(camera)
     assert (result.mask != hit).sum() <= 0.01 * hit.sum()  # silhouette pixels may differ (tessellation)
     inner = _interior(hit) & result.mask
-    errors = _angles_deg(result.normals[inner], expected[inner])
+    errors = angles_deg(result.normals[inner], expected[inner])
     assert errors.max() < 1.0, f"max normal error {errors.max():.3f} deg"
     # DiLiGenT axes: right half has n_x > 0, top half n_y > 0, everything faces the camera
     H, W = hit.shape

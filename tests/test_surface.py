@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("scipy", reason="geoprior.surface needs scipy (pip install 'geoprior[surface]')")
 
-from test_cli import FAST, run_cli, write_sphere_object
+from helpers import FAST, angles_deg, run_cli, write_sphere_object
 
 from geoprior.frames import convert_frame, convert_normals
 from geoprior.io.images import write_normal_png
@@ -41,11 +41,6 @@ def rel_rmse(surface, truth: AnalyticSurface, mask: np.ndarray | None = None) ->
         e = d - t
         e = e - e.mean()
     return float(np.sqrt(np.mean(e**2)) / truth.depth_range)
-
-
-def angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    cos = np.sum(a * b, axis=-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
-    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
 
 
 def read_ply(path: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:

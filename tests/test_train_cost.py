@@ -7,9 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_cli import run_cli
-from test_train_loaders import write_perp_scenes
-from test_train_loop import preserved_global_state
+from helpers import preserved_global_state, run_cli, write_perp_scenes
 
 import geoprior.train.cost
 from geoprior.cli import build_parser

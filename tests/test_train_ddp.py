@@ -7,14 +7,12 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-from test_train_loaders import write_perp_scenes
-from test_train_loop import preserved_global_state
+from helpers import free_port, preserved_global_state, write_perp_scenes
 from torch.nn.parallel import DistributedDataParallel
 
 from geoprior.data import SceneBatchSampler, SceneDataset, collate_scenes, derive_seed, find_scenes
@@ -66,18 +64,12 @@ def _worker(rank: int, port: int, data: str, out: str, results: str) -> None:
     dist.destroy_process_group()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_two_gloo_processes_match_one_process(tmp_path: Path) -> None:
     data = write_perp_scenes(tmp_path / "data", 4)
     results = tmp_path / "results"
     results.mkdir()
     # fork: the workers inherit the imported modules (a spawned interpreter spends seconds importing geoprior)
-    mp.start_processes(_worker, args=(_free_port(), str(data), str(tmp_path / "ddp"), str(results)), nprocs=WORLD,
+    mp.start_processes(_worker, args=(free_port(), str(data), str(tmp_path / "ddp"), str(results)), nprocs=WORLD,
                        join=True, start_method="fork")
 
     ranks = [torch.load(results / f"grads_{r}.pt", weights_only=True) for r in range(WORLD)]

@@ -10,8 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from test_train_loaders import write_perp_scenes
-from test_train_loop import preserved_global_state
+from helpers import preserved_global_state, write_perp_scenes
 
 from geoprior.checkpoint import read_state_dict
 from geoprior.cli.train import config_from_args, register
@@ -274,11 +273,11 @@ def _ddp_worker(rank: int, port: int, data: str, out: str, results: str) -> None
 
 def test_geometry_task_trains_under_ddp(data_root: Path, tmp_path: Path) -> None:
     import torch.multiprocessing as mp
-    from test_train_ddp import _free_port
+    from helpers import free_port
 
     results = tmp_path / "results"
     results.mkdir()
-    mp.start_processes(_ddp_worker, args=(_free_port(), str(data_root), str(tmp_path / "ddp"), str(results)),
+    mp.start_processes(_ddp_worker, args=(free_port(), str(data_root), str(tmp_path / "ddp"), str(results)),
                        nprocs=2, join=True, start_method="fork")
     params = [torch.load(results / f"params_{r}.pt", weights_only=True) for r in range(2)]
     assert all(torch.equal(params[0][k], params[1][k]) for k in params[0])  # averaged gradients: no drift

@@ -2,16 +2,14 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import random
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from test_train_loaders import write_perp_scenes
+from helpers import preserved_global_state, tiny_config, write_perp_scenes
 
 from geoprior.cli.train import config_from_args, register
 from geoprior.data import PSPerpDataset, SceneBatchSampler, collate_scenes
@@ -30,27 +28,6 @@ from geoprior.train import (
     sample_pixels,
     train,
 )
-
-
-@contextlib.contextmanager
-def preserved_global_state() -> Iterator[None]:
-    """train() seeds the global RNGs (it is an entry point); keep the test process's states and threads."""
-    py, np_state, threads = random.getstate(), np.random.get_state(), torch.get_num_threads()
-    with torch.random.fork_rng(devices=[]):
-        yield
-    random.setstate(py)
-    np.random.set_state(np_state)
-    torch.set_num_threads(threads)
-
-
-def tiny_config(data: Path, out: Path, **overrides) -> TrainConfig:
-    """A run that takes a second or two on CPU: micro preset, 32 px scenes, 64 sampled pixels."""
-    base: dict = {"data": (str(data),), "out": str(out), "preset": "micro", "image_size": 32, "batch_size": 2,
-                  "pixel_samples": 64, "val_pixel_samples": 512, "steps": 4, "log_every": 1, "ckpt_every": 2,
-                  "val_every": 2, "val_fraction": 0.2, "num_images": (3, 4), "progress": False, "seed": 7,
-                  "num_threads": 1}
-    base.update(overrides)
-    return TrainConfig(**base)
 
 
 @pytest.fixture(autouse=True, scope="module")

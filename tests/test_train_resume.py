@@ -21,9 +21,7 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-from test_train_ddp import _free_port
-from test_train_loaders import write_perp_scenes
-from test_train_loop import preserved_global_state
+from helpers import free_port, preserved_global_state, write_perp_scenes
 from torch.multiprocessing.spawn import ProcessExitedException
 
 import geoprior
@@ -112,7 +110,7 @@ def _ddp_worker(rank: int, port: int, data: str, out: str, kill_at: int, resume:
 
 
 def _two_processes(data: Path, out: Path, *, kill_at: int = 0, resume: bool = False) -> None:
-    mp.start_processes(_ddp_worker, args=(_free_port(), str(data), str(out), kill_at, resume), nprocs=2,
+    mp.start_processes(_ddp_worker, args=(free_port(), str(data), str(out), kill_at, resume), nprocs=2,
                        join=True, start_method="fork")
 
 

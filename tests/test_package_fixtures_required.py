@@ -28,7 +28,7 @@ def test_absent_fixture_fails_when_required(tmp_path: Path, monkeypatch: pytest.
 def test_ci_requires_fixtures_and_runs_the_readme_command() -> None:
     script = (ROOT / ".ci" / "run").read_text()
     readme = (ROOT / "README.md").read_text()
-    command = 'python -m pip install -q -e ".[test]" && python -m pytest -q'
+    command = 'python -m pip install -q -e ".[test]" && python -m ruff check . && python -m pytest -q'
     assert command in readme and command in script
     assert f"export {REQUIRE_ENV}=1" in script
     assert script.index(f"export {REQUIRE_ENV}=1") < script.index(command)

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from test_cli import FAST, run_cli, write_sphere_object
+from helpers import FAST, run_cli, write_sphere_object
 
 from geoprior.eval.runner import find_objects
 from geoprior.io.objects import read_object

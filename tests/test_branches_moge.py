@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from fixtures_util import shared_file_missing
-from moge_util import write_moge_file
+from moge_util import SMALL, V1_CONFIG, V2_CONFIG, _stack, random_moge_file, write_moge_file
 
 from geoprior import CheckpointError, GeometryBranch, GeoUniPS, MoGeBackbone, MoGeConfig, TokenBackbone
 from geoprior.baselines.moge import MoGe1, MoGe2, load_moge
@@ -18,35 +18,6 @@ from geoprior.train import load_init
 
 SPEC = Path(os.environ.get("GEOPRIOR_SPEC", Path(__file__).resolve().parents[1].parent / "shared" / "spec")) \
     / "moge_state_dict_keys.txt"
-SMALL = {"embed_dim": 32, "depth": 4, "num_heads": 2}
-V1_CONFIG = {"encoder": "dinov2_vitl14", "intermediate_layers": 4, "dim_proj": 16, "dim_upsample": [16, 8, 8],
-             "dim_times_res_block_hidden": 2, "num_res_blocks": 1, "last_conv_channels": 8, "output_mask": True}
-
-
-def _stack(conf: dict, widths: list[int], out: list) -> dict:
-    return {"dim_in": conf, "dim_res_blocks": widths, "dim_out": out, "num_res_blocks": [0, 1, 1, 1, 0],
-            "resamplers": ["conv_transpose"] * 3 + ["bilinear"], "res_block_in_norm": "none",
-            "res_block_hidden_norm": "none"}
-
-
-W = [16, 8, 8, 8, 8]
-V2_CONFIG = {"encoder": {"backbone": "dinov2_vitl14", "intermediate_layers": [0, 1, 2, 3], "dim_out": 16},
-             "neck": _stack([18, 2, 2, 2, 2], W, None), "points_head": _stack(W, W, [None] * 4 + [3]),
-             "mask_head": _stack(W, W, [None] * 4 + [1]), "normal_head": _stack(W, W, [None] * 4 + [3]),
-             "scale_head": {"dims": [32, 16, 1]}}
-
-
-def _random_file(tmp_path: Path, version: int, seed: int = 0) -> tuple[Path, torch.nn.Module]:
-    torch.manual_seed(seed)
-    model = (MoGe1(**V1_CONFIG, backbone_sizes=SMALL) if version == 1 else MoGe2(**V2_CONFIG, backbone_sizes=SMALL))
-    for p in model.parameters():
-        torch.nn.init.normal_(p, std=0.2)
-    sd = dict(model.state_dict())
-    prefix = "" if version == 1 else "encoder."
-    sd[prefix + "image_mean"] = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
-    sd[prefix + "image_std"] = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
-    config = V1_CONFIG if version == 1 else V2_CONFIG
-    return write_moge_file(tmp_path / f"v{version}.pt", config, sd), model
 
 
 def _edited(tmp_path: Path, src: Path, edit) -> Path:
@@ -145,7 +116,7 @@ def test_moge_presets_build_on_meta_with_the_right_projector():
 
 @pytest.mark.parametrize("version", [1, 2])
 def test_from_moge_reads_the_backbone_strictly(tmp_path, version):
-    path, model = _random_file(tmp_path, version)
+    path, model = random_moge_file(tmp_path, version)
     enc = MoGeConfig(version=version, **SMALL)
     branch = GeometryBranch.from_moge(path, layers=(0, 1, 2, 3), encoder=enc)
     src = model.backbone if version == 1 else model.encoder.backbone
@@ -161,7 +132,7 @@ def test_from_moge_reads_the_backbone_strictly(tmp_path, version):
 
 
 def test_from_moge_names_key_problems(tmp_path):
-    path, _ = _random_file(tmp_path, 1)
+    path, _ = random_moge_file(tmp_path, 1)
     enc = MoGeConfig(version=1, **SMALL)
     with pytest.raises(CheckpointError, match=r"asked for MoGe-2, but the file is MoGe-1"):
         GeometryBranch.from_moge(path, version=2, encoder=enc)
@@ -180,7 +151,7 @@ def test_from_moge_names_key_problems(tmp_path):
 
 
 def test_load_moge2_is_strict_where_upstream_is_not(tmp_path):
-    path, model = _random_file(tmp_path, 2)
+    path, model = random_moge_file(tmp_path, 2)
     loaded = load_moge(path, backbone_sizes=SMALL)
     image = torch.rand(1, 3, 40, 60)
     with torch.no_grad():
@@ -208,8 +179,7 @@ def test_training_init_from_a_moge_file(tmp_path):
 
 
 def test_micro_moge_trains_with_the_existing_loop(tmp_path):
-    from test_train_loaders import write_perp_scenes
-    from test_train_loop import preserved_global_state, tiny_config
+    from helpers import preserved_global_state, tiny_config, write_perp_scenes
 
     from geoprior.train import build_model, train
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_cli import run_cli, sphere_normals, write_sphere_object
-from test_moge_backbone import SMALL, _random_file
+from helpers import run_cli, sphere_normals, write_sphere_object
+from moge_util import SMALL, random_moge_file
 
 from geoprior.baselines.vggt_depth import VGGT_DEPTH_TINY, VGGTDepth
 from geoprior.frames import opencv_to_diligent
@@ -65,7 +65,7 @@ def test_eval_vggt_depth_cli(tmp_path, capsys):
 def test_eval_moge_normal_cli(tmp_path, capsys):
     root = tmp_path / "ds"
     write_sphere_object(root / "s.data")
-    path, model = _random_file(tmp_path, 2)
+    path, model = random_moge_file(tmp_path, 2)
     obj = torch.load(path, weights_only=True)
     head = "normal_head.output_blocks.4."
     obj["model"][head + "weight"].zero_()

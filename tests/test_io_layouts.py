@@ -8,8 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from test_cli import FAST, run_cli, write_sphere_object
-from test_frames import SIZE, decode_exr, sphere_in
+from helpers import FAST, SIZE, decode_exr, run_cli, sphere_in, write_sphere_object
 
 from geoprior.io.images import read_normals
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout

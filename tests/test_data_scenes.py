@@ -6,13 +6,13 @@ the other training tests.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import _write_normal16, _write_rgb16, render_object, write_perp_scene, write_perp_scenes
 
 from geoprior.data import (
     Dihedral,
@@ -30,62 +30,6 @@ from geoprior.data import (
 )
 
 # ----------------------------------------------------------------------------------------------------- scenes
-
-
-def render_object(size: int, rng: np.random.Generator, num_lights: int) -> dict[str, np.ndarray]:
-    """A sphere with a Gaussian bump, off centre: unit normals [S, S, 3] (x right, y up, z to camera), mask,
-    depth, white-albedo Lambertian images [K, S, S, 3] in [0, 1] and the light directions [K, 3]."""
-    centre = (np.arange(size) + 0.5 - size / 2) / (size / 2)
-    x, y = np.meshgrid(centre, -centre)  # rows go down, y goes up
-    cx, cy, r = rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), rng.uniform(0.6, 0.8)
-    s2 = r**2 - (x - cx) ** 2 - (y - cy) ** 2
-    mask = s2 > (0.3 * r) ** 2
-    s = np.sqrt(np.maximum(s2, 1e-6))
-    bx, by, amp, width = rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(0.05, 0.15), 0.25
-    bump = amp * np.exp(-((x - bx) ** 2 + (y - by) ** 2) / width**2)
-    hx = -(x - cx) / s - 2 * (x - bx) / width**2 * bump
-    hy = -(y - cy) / s - 2 * (y - by) / width**2 * bump
-    normal = np.stack([-hx, -hy, np.ones_like(hx)], axis=-1)
-    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    normal = np.where(mask[..., None], normal, 0.0).astype(np.float32)
-    theta = rng.uniform(0, 0.8, num_lights)
-    phi = rng.uniform(0, 2 * np.pi, num_lights)
-    lights = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1)
-    shading = np.clip(np.einsum("hwc,kc->khw", normal, lights), 0, None)
-    colour = rng.uniform(0.5, 1.0, (num_lights, 1, 1, 3))
-    images = (0.9 * shading[..., None] * colour * mask[None, ..., None]).astype(np.float32)
-    depth = np.where(mask, s + bump, 0).astype(np.float32)
-    return {"normal": normal, "mask": mask, "depth": depth, "images": images, "lights": lights.astype(np.float32)}
-
-
-def _write_rgb16(path: Path, rgb: np.ndarray) -> None:
-    assert cv2.imwrite(str(path), np.round(np.clip(rgb, 0, 1) * 65535).astype(np.uint16)[..., ::-1])
-
-
-def _write_normal16(path: Path, normal: np.ndarray) -> None:
-    encoded = np.where(np.any(normal != 0, axis=-1, keepdims=True), (normal + 1) / 2, 0)
-    _write_rgb16(path, encoded)
-
-
-def write_perp_scene(root: Path, index: int, *, size: int = 32, num_lights: int = 6, seed: int = 0) -> Path:
-    """``scene_XXXXXX.data/`` in the PS-Perp layout written by the renderer."""
-    obj = render_object(size, np.random.default_rng([seed, index]), num_lights)
-    folder = root / f"scene_{index:06d}.data"
-    folder.mkdir(parents=True)
-    for k, image in enumerate(obj["images"]):
-        _write_rgb16(folder / f"L{k:02d}.png", image)
-    _write_normal16(folder / "gt_normal.png", obj["normal"])
-    cv2.imwrite(str(folder / "mask.png"), obj["mask"].astype(np.uint8) * 255)
-    np.save(folder / "depth.npy", obj["depth"])
-    (folder / "scene.json").write_text(json.dumps({"seed": index, "lights": obj["lights"].tolist(),
-                                                   "camera": {"type": "orthographic"}}))
-    return folder
-
-
-def write_perp_scenes(root: Path, count: int, *, size: int = 32, num_lights: int = 6, seed: int = 0) -> Path:
-    for i in range(count):
-        write_perp_scene(root, i, size=size, num_lights=num_lights, seed=seed)
-    return root
 
 
 def write_wild_scene(root: Path, name: str, *, size: int = 32, num_lights: int = 5, with_mask: bool = False,

@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import angles_deg
 
 from geoprior.data.official import list_official_images, load_official
 from geoprior.data.transforms import (
@@ -66,12 +67,6 @@ def _make_ps_folder(root: Path, num_images: int = 4, dtype: type = np.uint8) -> 
     return folder, mask, normals
 
 
-def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angles between [..., 3] vectors in degrees, via atan2 (accurate near 0, unlike arccos of float32 dots)."""
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
-
-
 def _snapshot(folder: Path) -> dict[str, tuple[int, int, str]]:
     return {
         str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest())
@@ -92,7 +87,7 @@ def test_ps_folder_reads_images_mask_and_gt(tmp_path: Path) -> None:
     raw = cv2.imread(str(folder / "L02.png"), cv2.IMREAD_UNCHANGED)[..., ::-1]
     np.testing.assert_allclose(obj.images[1], raw / 255.0, atol=1e-7)
     np.testing.assert_array_equal(obj.mask, mask)
-    assert _angles_deg(obj.normal_gt[mask], normals[mask]).max() < 0.01  # 16-bit quantisation
+    assert angles_deg(obj.normal_gt[mask], normals[mask]).max() < 0.01  # 16-bit quantisation
     assert not obj.normal_gt[~mask].any()
     assert obj.light_dirs is None and obj.light_intensities is None
 
@@ -338,7 +333,7 @@ def test_uncrop_normals_round_trip() -> None:
     valid = norms > 0
     np.testing.assert_allclose(norms[valid], 1.0, atol=1e-5)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    assert _angles_deg(back[inner], normals[inner]).mean() < 1.0
+    assert angles_deg(back[inner], normals[inner]).mean() < 1.0
 
 
 def test_load_official_without_mask_or_gt_uses_whole_image(tmp_path: Path) -> None:

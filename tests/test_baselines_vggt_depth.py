@@ -2,8 +2,7 @@
 import numpy as np
 import pytest
 import torch
-from fixtures_util import assert_probe, load_fixture, require_fixture, subtree
-from test_fixture_aggregators import _frames
+from fixtures_util import assert_probe, fixture_frames, load_fixture, require_fixture, subtree
 
 from geoprior.baselines.vggt_depth import VGGT_DEPTH_TINY, VGGTDepth
 from geoprior.depth_normals import depth_to_normals
@@ -91,7 +90,7 @@ def test_fixture_vggt_depth_end_to_end_ns(fixture8, model_file):
 def test_fixture_vggt_depth_end_to_end_sq(fixture8, model_file):
     meta, t = fixture8
     folder = require_fixture("vggt_aggregator_tiny_inputs") / "vggt_aggregator_tiny_inputs"
-    images = _frames(folder, "sq", 518, 518, 3)
+    images = fixture_frames(folder, "sq", 518, 518, 3)
     torch.testing.assert_close(images.sum((2, 3, 4))[0].double() * 255, t["inputs/sq/frame_sums"].double(),
                                rtol=1e-6, atol=0)
     model = VGGTDepth.from_vggt(model_file, VGGT_DEPTH_TINY)

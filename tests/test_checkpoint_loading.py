@@ -26,16 +26,18 @@ def test_from_pretrained_assigns_the_files_tensors(micro, tmp_path):
     torch.save({"module." + k: v for k, v in micro.state_dict().items()}, tmp_path / "ckpt.pytmodel")
     save_safetensors(micro, tmp_path / "ckpt.safetensors")
     torch.save(micro.state_dict(), tmp_path / "legacy.pt", _use_new_zipfile_serialization=False)  # cannot be mapped
-    images, mask = _inputs()
-    ref = micro(images, mask, generator=1)
+    expected = micro.state_dict()
     for name in ("ckpt.pytmodel", "ckpt.safetensors", "legacy.pt"):
         loaded = GeoUniPS.from_pretrained(tmp_path / name, "micro")
         assert not any(t.is_meta for t in (*loaded.parameters(), *loaded.buffers())), name
-        assert torch.equal(loaded(images, mask, generator=1), ref), name
+        state = loaded.state_dict()  # every tensor, exactly (one forward below shows it is the same network)
+        assert state.keys() == expected.keys() and all(torch.equal(state[k], expected[k]) for k in expected), name
         assert not loaded.training and not loaded.geometry.backbone.training
         assert all(not p.requires_grad for p in loaded.geometry.backbone.parameters())  # frozen flags kept
         assert all(p.requires_grad for p in loaded.light.parameters())
         assert all(isinstance(p, nn.Parameter) for p in loaded.parameters())
+    images, mask = _inputs()
+    assert torch.equal(loaded(images, mask, generator=1), micro(images, mask, generator=1))
 
 
 def test_target_dtype_converts_each_tensor_from_the_file(micro, tmp_path):

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import pytest
 
-import geoprior
 from geoprior._moved import MOVED
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,13 +50,25 @@ def test_moved_key_filters_keep_their_old_names() -> None:
         checkpoint.not_a_filter  # noqa: B018
 
 
+_RUN_BOTH = """
+import runpy, sys
+for module, argv in (("geoprior.train.cli", ["train", "--help"]), ("geoprior.train.ablation", ["--help"])):
+    sys.argv = [module, *argv]
+    try:
+        runpy.run_module(module, run_name="__main__", alter_sys=True)
+    except SystemExit as done:
+        print(f"EXIT {module} {done.code}")
+"""
+
+
 def test_old_command_modules_still_run_as_scripts(tmp_path: Path) -> None:
     """``python -m geoprior.train.cli train ...`` (and render.cli) run the command line with the same arguments;
-    ``python -m geoprior.train.ablation`` runs ``geoprior ablation``."""
+    ``python -m geoprior.train.ablation`` runs ``geoprior ablation``. Both as ``python -m`` runs them (runpy), in
+    one interpreter: the start-up is most of the cost."""
     env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    for module, argv, expect in (("geoprior.train.cli", ["train", "--help"], "--pixel-samples"),
-                                 ("geoprior.train.ablation", ["--help"], "--run LABEL=RUN_DIR")):
-        done = subprocess.run([sys.executable, "-W", "ignore::FutureWarning", "-m", module, *argv], cwd=tmp_path,
-                              env=env, capture_output=True, text=True, timeout=120, check=False)
-        assert done.returncode == 0 and expect in done.stdout, (module, done.stderr[-2000:])
-    assert geoprior.__version__
+    done = subprocess.run([sys.executable, "-W", "ignore::FutureWarning", "-c", _RUN_BOTH], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "EXIT geoprior.train.cli 0" in done.stdout and "EXIT geoprior.train.ablation 0" in done.stdout
+    train_help, ablation_help = done.stdout.split("EXIT geoprior.train.cli 0")
+    assert "--pixel-samples" in train_help and "--run LABEL=RUN_DIR" in ablation_help

@@ -98,6 +98,8 @@ def test_fixture_geounips_tiny(case):
              model.geometry.register_forward_pre_hook(lambda m, a: captured.__setitem__("img", a[0])),
              model.geometry.backbone.register_forward_hook(lambda m, a, o: captured.__setitem__("geo_tok", o)),
              model.light.backbone.register_forward_hook(lambda m, a, o: captured.__setitem__("light_tok", o))]
+    encode = model.encode  # the forward's own context, kept (encoding again would double the test's time)
+    model.encode = lambda *args, **kwargs: captured.setdefault("glc", encode(*args, **kwargs))
     chunks = _chunks(t, p)
     nout = model(images, mask, decoder_resolution=Hd, canonical_resolution=canon,
                  pixel_samples=int(t[f"{p}pixel_samples"]), chunks=chunks)
@@ -113,7 +115,7 @@ def test_fixture_geounips_tiny(case):
     for name in ("geo", "light"):
         if f"{p}expected/{name}_dpt_259/stats64" in t:
             assert_probe(captured[name][0], subtree(t, f"{p}expected/{name}_dpt_259/"))
-    glc = model.encode(images, mask)
+    glc = captured["glc"]
     if f"{p}expected/geo_dpt_256/stats64" in t:
         assert_probe(glc[0, :, :128], subtree(t, f"{p}expected/geo_dpt_256/"))
         assert_probe(glc[0, :, 128:], subtree(t, f"{p}expected/light_dpt_256/"))

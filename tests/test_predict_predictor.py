@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from test_cli import sphere_normals, write_sphere_object
+from helpers import sphere_normals, write_sphere_object
 from torch import Tensor, nn
 
 from geoprior.data.official import list_official_images, load_official

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from test_cli import FAST, run_cli, save_micro_checkpoint, write_sphere_object
+from helpers import FAST, run_cli, save_micro_checkpoint, write_sphere_object
 
 RANDOM = ["--random-weights", *FAST]
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_cli import FAST, run_cli, write_sphere_object
+from helpers import FAST, run_cli, write_sphere_object
 
 import geoprior.cli.eval
 import geoprior.cli.predict as cli

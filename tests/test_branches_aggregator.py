@@ -1,20 +1,10 @@
 """Fixtures 3 and 5: the VGGT (frame/global) aggregator with VGGT-1B key names, and the light aggregator."""
-import cv2
-import numpy as np
 import pytest
 import torch
-from fixtures_util import aggregator_from_fixture, load_fixture, require_fixture, subtree
+from fixtures_util import aggregator_from_fixture, fixture_frames, load_fixture, require_fixture, subtree
 
 from geoprior.branches.aggregator import filter_vggt_1b
 from geoprior.checkpoint import load_strict
-
-
-def _frames(folder, tag, H, W, S):
-    imgs = []
-    for s in range(S):
-        bgr = cv2.imread(str(folder / f"{tag}_{H}x{W}_frame{s}.png"), cv2.IMREAD_COLOR)
-        imgs.append(torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255).permute(2, 0, 1))
-    return torch.stack(imgs)[None]
 
 
 @pytest.mark.parametrize("case", ["sq", "ns"])
@@ -24,7 +14,7 @@ def test_fixture_vggt_aggregator(case):
     agg = aggregator_from_fixture(meta["config"])
     load_strict(agg, filter_vggt_1b(t), source="vggt_aggregator_tiny")
     s = meta["shapes"][case]
-    images = _frames(folder, case, s["H"], s["W"], s["S"])
+    images = fixture_frames(folder, case, s["H"], s["W"], s["S"])
     idx = t[f"{case}/token_subset_idx"]
     with torch.no_grad():
         dino = agg.patch_embed(agg.standardize(images).flatten(0, 1))
@@ -46,7 +36,7 @@ def test_fixture_vggt_aggregator_keeps_only_requested_layers():
     folder = require_fixture(meta["inputs"]["folder"]) / meta["inputs"]["folder"]
     agg = aggregator_from_fixture(meta["config"])
     load_strict(agg, filter_vggt_1b(t))
-    images = _frames(folder, "sq", 518, 518, 3)
+    images = fixture_frames(folder, "sq", 518, 518, 3)
     with torch.no_grad():
         picked = agg(images, layers=[2, 0])
     idx = t["sq/token_subset_idx"]

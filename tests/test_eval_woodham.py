@@ -8,17 +8,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import angles_deg
 
 from geoprior.eval import RGB2GRAY_WEIGHTS, mean_angular_error, woodham, woodham_object
 from geoprior.io import read_diligent, read_object
 
 H, W = 48, 56
 NUM_LIGHTS = 12
-
-
-def _angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
 
 
 def _sphere() -> tuple[np.ndarray, np.ndarray]:
@@ -109,7 +105,7 @@ def test_read_diligent_png_gt_uses_diligent_decoding(diligent_object: dict) -> N
     mask, normals = diligent_object["mask"], diligent_object["normals"]
     assert obj.meta["normal_file"] == "Normal_gt.png"
     assert not obj.normal_gt[~mask].any()
-    assert _angles_deg(obj.normal_gt[mask], normals[mask]).max() < 0.5  # 8-bit quantisation, v / 128 - 1
+    assert angles_deg(obj.normal_gt[mask], normals[mask]).max() < 0.5  # 8-bit quantisation, v / 128 - 1
 
 
 def test_read_diligent_follows_filenames_txt_order(diligent_object: dict) -> None:
@@ -130,7 +126,7 @@ def test_woodham_recovers_sphere_normals(diligent_object: dict) -> None:
     estimate = woodham_object(obj)
     assert estimate.shape == (H, W, 3)
     assert not estimate[~mask].any()
-    errors = _angles_deg(estimate[mask], normals[mask])
+    errors = angles_deg(estimate[mask], normals[mask])
     assert errors.max() < 0.5  # noise-free Lambertian data; only 16-bit quantisation remains
     assert mean_angular_error(estimate, normals, mask, protocol="mask") < 0.5
 
@@ -139,7 +135,7 @@ def test_woodham_with_bgr_intensities_is_wrong(diligent_object: dict) -> None:
     obj = read_diligent(diligent_object["folder"])
     mask, normals = diligent_object["mask"], diligent_object["normals"]
     swapped = woodham(obj.images, obj.light_dirs, obj.mask, obj.light_intensities[:, ::-1])
-    assert _angles_deg(swapped[mask], normals[mask]).mean() > 1.0
+    assert angles_deg(swapped[mask], normals[mask]).mean() > 1.0
 
 
 def test_woodham_clamps_grey_like_matlab() -> None:
@@ -150,7 +146,7 @@ def test_woodham_clamps_grey_like_matlab() -> None:
     expected = np.linalg.lstsq(dirs, np.minimum(grey, 1.0), rcond=None)[0]
     np.testing.assert_allclose(clamped, expected / np.linalg.norm(expected), atol=1e-12)
     unclamped = woodham(images, dirs, clamp=False)[0, 0]
-    assert _angles_deg(clamped, unclamped) > 1.0
+    assert angles_deg(clamped, unclamped) > 1.0
     np.testing.assert_allclose(RGB2GRAY_WEIGHTS, [0.298936, 0.587043, 0.114021], atol=1e-6)
 
 
