@@ -101,7 +101,7 @@ train() {  # three processes side by side: (pretrain, then prior), light, random
 }
 
 eval() {  # Table 4 in miniature -> $RUNS/table4.md (and .json)
-  nice -n 19 $PY -m geoprior.train.ablation --test "$RUNS/data/test_persp" --test "$RUNS/data/test_ortho" \
+  $RUN ablation --test "$RUNS/data/test_persp" --test "$RUNS/data/test_ortho" \
     --run "light only=$RUNS/light_only" --run "dual, random frozen prior=$RUNS/dual_random" \
     --run "dual, pretrained frozen prior=$RUNS/dual_prior" \
     --run "shipped demo model today=$REPO/geoprior/weights/demo.safetensors" --k "$KS" \
@@ -110,11 +110,11 @@ eval() {  # Table 4 in miniature -> $RUNS/table4.md (and .json)
 
 eval_capture() {  # the runs and least squares on the capture-like held-out scenes -> $RUNS/table_capture.md (.json)
   local d="$RUNS/data"
-  nice -n 19 $PY -m geoprior.train.ablation --test "$d/test_cap_persp" --test "$d/test_cap_ortho" --test "$d/test_dir_ortho" \
+  $RUN ablation --test "$d/test_cap_persp" --test "$d/test_cap_ortho" --test "$d/test_dir_ortho" \
     --run "light only=$RUNS/light_only" --run "dual, random frozen prior=$RUNS/dual_random" \
     --run "dual, pretrained frozen prior=$RUNS/dual_prior" --run "the same + capture-like data=$RUNS/dual_prior_capture" \
     --k "$KS" --threads "$THREADS" --out "$RUNS/table_capture"
-  nice -n 19 $PY -m geoprior.train.ablation --test "$d/test_dir_ortho" --run "least squares (calibrated)=woodham" \
+  $RUN ablation --test "$d/test_dir_ortho" --run "least squares (calibrated)=woodham" \
     --k "$KS" --threads "$THREADS" --out "$RUNS/table_capture_woodham"
 }
 
