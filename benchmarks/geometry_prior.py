@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from geoprior.checkpoint import read_state_dict
 from geoprior.data import SceneDataset, SceneKey, find_scenes
 from geoprior.eval.metrics import mean_angular_error
-from geoprior.train.geometry import GeometryPretrainer, set_normal_error
+from geoprior.train.geometry_task import GeometryPretrainer, set_normal_error
 
 
 def _error(normal: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> float:

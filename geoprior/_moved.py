@@ -32,7 +32,10 @@ MOVED: dict[str, str | tuple[str, ...]] = {
     "geoprior.surface.cli": "geoprior.cli.integrate",
     "geoprior.render.cli": "geoprior.cli.render",
     "geoprior.train.cli": "geoprior.cli.train",
-    "geoprior.train.loop": ("geoprior.train.config", "geoprior.train.model", "geoprior.train.ps",
+    "geoprior.train.geometry": "geoprior.train.geometry_task",
+    "geoprior.surface.camera": "geoprior.surface.projection",
+    "geoprior.baselines.vggt_depth.camera": "geoprior.baselines.vggt_depth.camera_head",
+    "geoprior.train.loop": ("geoprior.train.settings", "geoprior.train.model_setup", "geoprior.train.ps",
                             "geoprior.train.engine"),
 }
 

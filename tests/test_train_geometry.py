@@ -17,7 +17,7 @@ from geoprior.cli.train import config_from_args, register
 from geoprior.models import GeoUniPS
 from geoprior.train import GeometryPretrainer, TrainConfig, get_task, list_tasks, train
 from geoprior.train.ablation import evaluate_runs, format_table, load_run
-from geoprior.train.geometry import affine_invariant_depth_loss, backbone_state
+from geoprior.train.geometry_task import affine_invariant_depth_loss, backbone_state
 
 
 def geometry_config(data: Path, out: Path, **overrides) -> TrainConfig:
@@ -143,7 +143,7 @@ def test_init_projector_starts_the_projector_from_the_pretrained_one(pretrained,
 def test_a_checkpoint_from_before_a_new_setting_resumes_with_its_default(tmp_path: Path) -> None:
     import dataclasses
 
-    from geoprior.train.config import check_resume_config
+    from geoprior.train.settings import check_resume_config
 
     cfg = TrainConfig(data=("d",), out=str(tmp_path), preset="micro", init="b.safetensors")
     old = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()

@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 
 from geoprior.checkpoint import CheckpointError
 from geoprior.errors import UsageError
-from geoprior.io.records import setting_differences
+from geoprior.io.identity import setting_differences
 from geoprior.models.pretrained import DEMO_WEIGHTS, default_checkpoint, load_model
 
 from . import ablation, demo, eval, integrate, predict, render, report, train, weights

@@ -1,6 +1,6 @@
 """``geoprior eval``: the per-object MAE table of a method over a dataset, at several K and seeds.
 
-``--records DIR`` keeps each object's runs (:mod:`geoprior.eval.records`), so a rerun of the same settings resumes;
+``--records DIR`` keeps each object's runs (:mod:`geoprior.eval.saved_runs`), so a rerun of the same settings resumes;
 under ``torchrun`` rank r takes objects r, r + N, ... and rank 0 prints and writes the table.
 """
 
@@ -19,9 +19,9 @@ import torch
 from geoprior.distributed import gather_all, shard, teardown
 from geoprior.errors import UsageError
 from geoprior.eval.metrics import format_error_table
-from geoprior.eval.records import saved_runs
 from geoprior.eval.runner import ObjectRecord, find_objects, iter_dataset, k_label, records_to_json, records_to_table
-from geoprior.io.records import object_identity
+from geoprior.eval.saved_runs import saved_runs
+from geoprior.io.identity import object_identity
 from geoprior.predict import Predictor
 
 from .common import (

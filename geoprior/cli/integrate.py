@@ -19,10 +19,10 @@ import numpy as np
 from geoprior.errors import UsageError
 from geoprior.frames import FRAMES
 from geoprior.io.images import read_image, read_mask, read_normals
-from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
 from geoprior.surface.integrate import METHODS, Surface, integrate
 from geoprior.surface.linear import ConvergenceError, import_scipy
 from geoprior.surface.outputs import SURFACE_FILES, publish_surface, write_surface_outputs
+from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
 
 __all__ = ["add_surface_options", "camera_from_args", "integrate_with_progress", "register"]
 

@@ -1,7 +1,7 @@
 """``geoprior predict``: normal maps (and optionally surfaces) for an object folder or a folder of objects.
 
 Each object is written to OUTPUT/<object>/ atomically, with result.json recording its identity (settings and input,
-:mod:`geoprior.io.records`); a rerun keeps a complete result of the same identity unless ``--overwrite``. Under
+:mod:`geoprior.io.identity`); a rerun keeps a complete result of the same identity unless ``--overwrite``. Under
 ``torchrun`` rank r takes objects r, r + N, ... and rank 0 prints the summary.
 """
 
@@ -22,10 +22,10 @@ from geoprior.distributed import gather_all, shard, teardown
 from geoprior.errors import UsageError
 from geoprior.eval.runner import find_objects, run_object
 from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
+from geoprior.io.identity import finished_record, object_identity
 from geoprior.io.images import write_error_map, write_tiled_preview
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
 from geoprior.io.objects import PSObject, read_object
-from geoprior.io.records import finished_record, object_identity
 from geoprior.predict import Predictor
 from geoprior.shading import MIN_IMAGES, THRESHOLDS
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
@@ -117,7 +117,7 @@ def _check_surface_options(args: argparse.Namespace) -> None:
     if args.focal is not None and not (np.isfinite(args.focal) and args.focal > 0):
         raise UsageError(f"--focal must be a positive number of pixels, got {args.focal}")
     if args.intrinsics:
-        from geoprior.surface.camera import read_intrinsics
+        from geoprior.surface.projection import read_intrinsics
 
         try:
             args.intrinsics_matrix = read_intrinsics(args.intrinsics).matrix.tolist()

@@ -5,10 +5,10 @@ brings pyamg for fast large solves). Normals are in geoprior's frame (x right, y
 """
 
 from geoprior.frames import convert_frame, convert_normals
-from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
 from geoprior.surface.integrate import METHODS, Surface, integrate, points_from_depth
 from geoprior.surface.linear import ConvergenceError
 from geoprior.surface.mesh import Mesh, build_mesh, geometry_normals
+from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
 from geoprior.surface.writers import (
     render_preview,
     write_depth,

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera
+from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera
 
 __all__ = ["AnalyticSurface", "hemisphere", "perspective_sphere", "plane_with_box", "revolution"]
 

@@ -19,11 +19,11 @@ from typing import Literal
 import numpy as np
 
 from geoprior.surface.bini import Scheme, SolveResult, solve_weighted
-from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera
 from geoprior.surface.grid import PixelGraph
 from geoprior.surface.linear import SparseSolver, import_scipy
 from geoprior.surface.normals import BackFacing, check_normals, gradient_field
 from geoprior.surface.poisson import solve_fft
+from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera
 
 __all__ = ["METHODS", "Surface", "integrate", "points_from_depth"]
 

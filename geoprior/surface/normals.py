@@ -25,7 +25,7 @@ from typing import Literal
 
 import numpy as np
 
-from geoprior.surface.camera import Camera, OrthographicCamera, PerspectiveCamera
+from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera
 
 __all__ = ["GradientField", "check_normals", "gradient_field"]
 

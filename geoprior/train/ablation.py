@@ -34,8 +34,8 @@ from geoprior.io.objects import PSObject, read_object
 from geoprior.models import GeoUniPS
 from geoprior.predict import Predictor
 
-from .config import CHECKPOINT_FORMAT, TrainConfig
-from .model import load_init, load_model_state
+from .model_setup import load_init, load_model_state
+from .settings import CHECKPOINT_FORMAT, TrainConfig
 from .tasks import get_task
 
 __all__ = ["HELD_OUT_PIXEL_SAMPLES", "WOODHAM", "evaluate_runs", "format_table", "load_run"]

@@ -22,8 +22,8 @@ from torch.utils._pytree import tree_leaves
 from geoprior.data import SceneDataset, find_scenes
 from geoprior.models import get_config
 
-from .config import TrainConfig
-from .model import apply_freeze
+from .model_setup import apply_freeze
+from .settings import TrainConfig
 from .tasks import get_task
 
 __all__ = ["StepMemory", "available_memory", "dense_example_step", "estimate_step_memory", "example_inputs",

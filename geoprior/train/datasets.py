@@ -6,7 +6,7 @@ from typing import Any
 
 from geoprior.data import SceneDataset, find_scenes, split_scenes
 
-from .config import TrainConfig
+from .settings import TrainConfig
 
 __all__ = ["build_datasets"]
 

@@ -34,9 +34,9 @@ from geoprior.data import SceneBatchSampler, collate_scenes, derive_seed
 from geoprior.distributed import Process, barrier, setup_process, teardown
 from geoprior.io.atomic import atomic_write_text
 
-from .config import TrainConfig, TrainResult
-from .model import apply_freeze, load_init
+from .model_setup import apply_freeze, load_init
 from .run_state import RunState, decide_resume, load_checkpoint, save_checkpoint, seed_all
+from .settings import TrainConfig, TrainResult
 from .tasks import Task, get_task
 
 __all__ = ["WarmupStepDecay", "build_optimizer", "build_scheduler", "train"]

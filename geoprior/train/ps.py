@@ -14,11 +14,11 @@ from geoprior.decoder import masked_indices, rng_device
 from geoprior.eval.metrics import mean_angular_error
 from geoprior.models import GeoUniPS
 
-from .config import TrainConfig
 from .cost import example_inputs
 from .datasets import build_datasets
 from .losses import normal_mse_loss
-from .model import build_model
+from .model_setup import build_model
+from .settings import TrainConfig
 from .tasks import Task, register_task
 
 __all__ = ["PS_TASK", "TrainingStep", "evaluate", "gather_targets", "sample_pixels"]

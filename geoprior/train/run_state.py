@@ -21,8 +21,8 @@ from geoprior.distributed import Process, barrier
 from geoprior.io.atomic import atomic_write
 from geoprior.models import GeoUniPS
 
-from .config import CHECKPOINT_FORMAT, TrainConfig, check_resume_config
-from .model import load_model_state, model_state
+from .model_setup import load_model_state, model_state
+from .settings import CHECKPOINT_FORMAT, TrainConfig, check_resume_config
 from .tasks import Task, get_task
 
 __all__ = ["RunState", "decide_resume", "load_checkpoint", "save_checkpoint", "seed_all"]

@@ -4,7 +4,7 @@ The loop owns everything a task shares (seeding, data order, optimiser, schedule
 metrics file); a :class:`Task` supplies the model, the data, the per-batch losses, the validation figure and any
 extra files written at the end. ``"ps"`` (photometric stereo, the paper's recipe) is registered by
 :mod:`geoprior.train.ps`, ``"geometry"`` (depth + normals from images under uncontrolled light, the pretraining
-of a small geometry backbone) by :mod:`geoprior.train.geometry`.
+of a small geometry backbone) by :mod:`geoprior.train.geometry_task`.
 """
 from __future__ import annotations
 

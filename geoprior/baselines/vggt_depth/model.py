@@ -11,7 +11,7 @@ from ...branches.base import build_aggregator
 from ...branches.dpt import DPTHead
 from ...config import AggregatorConfig, BranchConfig
 from ...depth_normals import depth_to_normals
-from .camera import CameraHead, pose_encoding_to_cameras
+from .camera_head import CameraHead, pose_encoding_to_cameras
 
 __all__ = ["VGGTDepthConfig", "VGGTDepth", "VGGTDepthOutput", "VGGT_1B", "VGGT_DEPTH_TINY"]
 

@@ -1,6 +1,6 @@
 """``geoprior eval --records``: an object's kept runs, read back only when they are of the same identity.
 
-The identity (settings and input) and its comparison are :mod:`geoprior.io.records`'s.
+The identity (settings and input) and its comparison are :mod:`geoprior.io.identity`'s.
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from geoprior.eval.runner import ObjectRecord
-from geoprior.io.records import setting_differences
+from geoprior.io.identity import setting_differences
 
 __all__ = ["saved_runs"]
 

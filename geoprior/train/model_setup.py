@@ -17,13 +17,14 @@ from geoprior.checkpoint import CheckpointError, load_strict, read_state_dict
 from geoprior.models import GeoUniPS, get_config
 from geoprior.models.sidecar import filter_geounips_official
 
-from .config import CHECKPOINT_FORMAT, TrainConfig
+from .settings import CHECKPOINT_FORMAT, TrainConfig
 
 __all__ = ["GEOMETRY_TASK_PREFIX", "apply_freeze", "build_model", "load_init", "load_model_state", "model_state"]
 
 _logger = logging.getLogger(__name__)
 
-#: Prefix of the geometry task's projector and head in its ``backbone.safetensors`` (:mod:`geoprior.train.geometry`).
+#: Prefix of the geometry task's projector and head in its ``backbone.safetensors``
+#: (:mod:`geoprior.train.geometry_task`).
 GEOMETRY_TASK_PREFIX = "geometry_task."
 _FREEZE_ALIASES: dict[str, tuple[str, ...]] = {"none": (), "encoder": ("geometry", "light")}
 

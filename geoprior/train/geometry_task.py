@@ -31,10 +31,10 @@ from geoprior.eval.metrics import mean_angular_error
 from geoprior.models import get_config
 from geoprior.models.geounips import encoder_input
 
-from .config import TrainConfig
 from .datasets import build_datasets
-from .model import GEOMETRY_TASK_PREFIX as TASK_PREFIX
+from .model_setup import GEOMETRY_TASK_PREFIX as TASK_PREFIX
 from .ps import TrainingStep
+from .settings import TrainConfig
 from .tasks import Task, register_task
 
 __all__ = ["GEOMETRY_TASK", "GeometryPretrainer", "affine_invariant_depth_loss", "backbone_state",

@@ -40,7 +40,7 @@ class TrainConfig:
     pretrained projector (it stays trainable); by default only the backbone is taken. ``val_every``: None
     validates at each epoch end, 0 never.
     ``task``: a registered :class:`~geoprior.train.tasks.Task` ("ps": photometric stereo; "geometry": depth and
-    normals, :mod:`geoprior.train.geometry`).
+    normals, :mod:`geoprior.train.geometry_task`).
     ``num_threads`` and ``deterministic`` change process-wide torch settings (``torch.set_num_threads``,
     ``torch.use_deterministic_algorithms``), as a training entry point may.
     """
