@@ -1,10 +1,10 @@
 """Pre-norm transformer block (VGGT / DINOv2 layout and key names)."""
 from __future__ import annotations
 
-from timm.layers import LayerScale, Mlp
 from torch import Tensor, nn
 
 from .attention import Attention
+from .mlp import LayerScale, Mlp
 from .rope import RotaryPositionEmbedding2D
 
 __all__ = ["Block"]
@@ -43,7 +43,7 @@ class Block(nn.Module):
         )
         self.ls1 = LayerScale(dim, init_values=init_values, **factory)
         self.norm2 = nn.LayerNorm(dim, eps=norm_eps, **factory)
-        self.mlp = Mlp(dim, hidden_features=int(dim * mlp_ratio), act_layer=nn.GELU, bias=ffn_bias, **factory)
+        self.mlp = Mlp(dim, hidden_features=int(dim * mlp_ratio), bias=ffn_bias, **factory)
         self.ls2 = LayerScale(dim, init_values=init_values, **factory)
 
     def forward(self, x: Tensor, pos: Tensor | None = None) -> Tensor:

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from timm.layers import Mlp
 from torch import Tensor, nn
 
 from ...layers import Block
+from ...layers.mlp import Mlp
 
 __all__ = ["CameraHead", "pose_encoding_to_cameras", "quaternion_to_matrix"]
 
@@ -34,7 +34,7 @@ class CameraHead(nn.Module):
         self.embed_pose = nn.Linear(9, dim_in, **f)
         self.poseLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim_in, 3 * dim_in, **f))
         self.adaln_norm = nn.LayerNorm(dim_in, elementwise_affine=False, eps=1e-6, **f)
-        self.pose_branch = Mlp(dim_in, dim_in // 2, 9, act_layer=nn.GELU, **f)
+        self.pose_branch = Mlp(dim_in, dim_in // 2, 9, **f)
 
     def forward(self, tokens: Tensor, num_iterations: int = 4) -> list[Tensor]:
         pose_tokens = self.token_norm(tokens[:, :, 0])
