@@ -86,6 +86,8 @@ class Aggregator(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
+        if self.camera_token.is_meta:  # built for a checkpoint to fill (normal_ on meta would import torch._dynamo)
+            return
         nn.init.normal_(self.camera_token, std=1e-6)
         nn.init.normal_(self.register_token, std=1e-6)
 

@@ -57,6 +57,8 @@ class DinoV2(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
+        if self.cls_token.is_meta:  # built for a checkpoint to fill (normal_ on meta would import torch._dynamo)
+            return
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         nn.init.normal_(self.cls_token, std=1e-6)
         if self.num_register_tokens:
