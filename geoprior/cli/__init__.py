@@ -23,7 +23,8 @@ from geoprior.errors import UsageError
 from geoprior.io.identity import setting_differences
 from geoprior.models.pretrained import DEMO_WEIGHTS, default_checkpoint, load_model
 
-from . import ablation, demo, eval, integrate, predict, render, report, train, weights
+from . import ablation, demo, integrate, predict, render, report, train, weights
+from . import eval as eval_command  # the module eval.py, not the builtin
 
 __all__ = ["CLIError", "DEMO_WEIGHTS", "build_parser", "default_checkpoint", "load_model", "main",
            "setting_differences"]
@@ -34,7 +35,7 @@ _logger = logging.getLogger("geoprior.cli")
 CLIError = UsageError
 
 #: The command modules, in the order ``geoprior --help`` lists them.
-COMMANDS = (predict, eval, weights, integrate, render, train, ablation, demo, report)
+COMMANDS = (predict, eval_command, weights, integrate, render, train, ablation, demo, report)
 
 
 def build_parser() -> argparse.ArgumentParser:

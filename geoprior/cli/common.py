@@ -38,6 +38,7 @@ GATHER_TIMEOUT = timedelta(days=7)
 
 
 def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
     try:
         value = int(text)
     except ValueError:
@@ -48,6 +49,7 @@ def positive_int(text: str) -> int:
 
 
 def int_list(text: str) -> list[int]:
+    """argparse type: "0,1,2" -> [0, 1, 2] (at least one)."""
     try:
         values = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
@@ -73,6 +75,7 @@ def k_list(text: str) -> list[int | None]:
 
 
 def resolve_device(device: str) -> torch.device:
+    """``--device``: "auto" (CUDA, else MPS, else CPU) or a device this machine has; UsageError otherwise."""
     if device == "auto":
         if torch.cuda.is_available():
             return torch.device("cuda")
@@ -90,8 +93,13 @@ def resolve_device(device: str) -> torch.device:
 
 
 def make_predictor(args: argparse.Namespace, device: torch.device) -> tuple[Predictor, dict[str, Any]]:
+    """The model of the model options on ``device``, wrapped in a Predictor, and where its weights came from."""
     model, source = load_model(args.checkpoint, args.preset, random_weights=args.random_weights, seed=args.seed[0]
                                if isinstance(args.seed, list) else args.seed)
+    if source["random_weights"]:
+        message = (f"WARNING: using RANDOM weights (preset {source['preset']!r}); the normals are meaningless. "
+                   "Pass --checkpoint for real results.")
+        print("!" * 80 + "\n" + message + "\n" + "!" * 80, file=sys.stderr)
     model = model.to(device=device, dtype=DTYPES[args.dtype])
     predictor = Predictor(model, precision=args.precision, max_res=args.max_res, tile_size=args.tile_size,
                           scalable=args.scalable, pixel_samples=args.pixel_samples)
@@ -117,6 +125,7 @@ def shading_mode_of(args: argparse.Namespace) -> str:
 
 
 def progress(iterable, total: int, desc: str, proc: Process):
+    """A progress bar on stderr over ``iterable`` on rank 0 (the iterable itself elsewhere)."""
     if not proc.is_main:  # one bar per job: rank 0 shows its share
         return iterable
     try:
@@ -148,6 +157,7 @@ def start_processes(args: argparse.Namespace) -> Process:
 
 
 def write_text_atomic(path: Path, text: str, overwrite: bool) -> None:
+    """:func:`~geoprior.io.atomic.atomic_write_text`, an existing file or missing folder being a UsageError."""
     try:
         atomic_write_text(path, text, overwrite=overwrite)
     except (FileExistsError, FileNotFoundError) as err:
@@ -155,6 +165,7 @@ def write_text_atomic(path: Path, text: str, overwrite: bool) -> None:
 
 
 def model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None:
+    """The model group: checkpoint, preset, device, dtype, precision, sizes, protocol, seed(s)."""
     group = parser.add_argument_group("model")
     group.add_argument("--checkpoint", help="official ckpt.pytmodel, a .safetensors from 'geoprior convert', a folder, "
                        "or a Hub name ('geounips', 'org/name[@rev]', 'hf://org/name/file'; see 'geoprior weights')")
@@ -185,6 +196,7 @@ def model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None:
 
 
 def shading_option(parser: argparse.ArgumentParser) -> None:
+    """``--shading auto|on|off``."""
     parser.add_argument("--shading", choices=("auto", "on", "off"), default=None,
                         help="uncalibrated photometric stereo on the network's normals, with no light information "
                              "(6+ images): auto (default) keeps its normals where the fit says the images support "

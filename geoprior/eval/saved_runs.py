@@ -16,6 +16,7 @@ __all__ = ["saved_runs"]
 
 _logger = logging.getLogger(__name__)
 
+
 def saved_runs(path: Path, settings: dict[str, Any]) -> list[ObjectRecord] | None:
     """An object's records from ``--records`` if complete and of these settings (the input's identity
     included, compared both ways); None if absent or unreadable."""

@@ -7,7 +7,6 @@ checkpoint says about itself (its preset, its sidecar) is :mod:`geoprior.models.
 from __future__ import annotations
 
 import logging
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -64,9 +63,6 @@ def load_model(checkpoint: str | Path | None, preset: str | None = None, *, rand
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = GeoUniPS.from_preset(name)
-    message = (f"WARNING: using RANDOM weights (preset {name!r}); the normals are meaningless. "
-               "Pass --checkpoint for real results.")
-    _logger.info(message)
-    print("!" * 80 + "\n" + message + "\n" + "!" * 80, file=sys.stderr)
+    _logger.info("random weights of preset %s (seed %d): the normals are meaningless", name, seed)
     return model.eval(), {"checkpoint": None, "preset": name, "random_weights": True}
 
