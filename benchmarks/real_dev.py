@@ -10,6 +10,7 @@ network, the default (auto), the stage forced on, and the worst scene of auto ag
 
     python benchmarks/real_dev.py [--data ../shared/real_dev/diligent_crop] [--ks 1,4,16] [--seeds 0] [--threads 2]
     python benchmarks/real_dev.py --renders DIR [DIR ...]
+    python benchmarks/real_dev.py --checkpoint RUN/demo.safetensors   # another model (sidecar RUN/demo.json)
 
 Not a test: pytest never collects this folder.
 """
@@ -98,11 +99,14 @@ def main() -> None:
     parser.add_argument("--ks", default="1,4,16")
     parser.add_argument("--seeds", default="0", help="image draws, comma-separated: one table each")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--checkpoint", default=None,
+                        help="weights to score (default: the shipped demo model); a sidecar NAME.json beside them sets "
+                             "the inference settings")
     parser.add_argument("--no-timing", action="store_true", help="skip the 512² blob timing row")
     parser.add_argument("--renders", type=Path, nargs="+", help="folders of rendered scenes: their rows only")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    model, _ = load_model(None)
+    model, _ = load_model(args.checkpoint)
     predictor = Predictor(model)
     if args.renders:
         _render_rows(predictor, args.renders)

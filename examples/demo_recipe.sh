@@ -10,6 +10,10 @@
 # After STEPS=1600 of light, random and prior: "capture" renders capture-like scenes (one object, directional/point
 # lights), "capture_prior" continues the prior run on them beside the first data (to CAPTURE_STEPS, in a copy), and
 # "eval_capture" scores every run and calibrated least squares on the capture-like held-out scenes.
+# For real photographs (docs/demo_model.md, "Fine-tuned for the field"): "field_data" renders scenes lit like DiLiGenT
+# (geoprior render --capture), "field" fine-tunes the shipped model on them beside the first data (to FIELD_STEPS, one
+# process of THREADS threads), "eval_field" scores it against the shipped model on the held-out renders and on the
+# real captures (benchmarks/real_dev.py; REAL_DEV: the diligent_crop folder).
 #
 # Every stage is resumable: rerunning the same command skips complete scenes and continues each training run from
 # its last checkpoint (a finished run only rewrites its final files; a larger STEPS continues it further). Outputs
@@ -25,6 +29,7 @@ RUNS=${RUNS:-demo_runs}
 STEPS=${STEPS:-800}
 PRE_STEPS=${PRE_STEPS:-3000}
 CAPTURE_STEPS=${CAPTURE_STEPS:-2400}
+FIELD_STEPS=${FIELD_STEPS:-600}
 THREADS=${THREADS:-1}
 TRAIN_SCENES=${TRAIN_SCENES:-128}
 TEST_SCENES=${TEST_SCENES:-20}
@@ -62,7 +67,20 @@ capture() {  # like a capture in a dark room: one object, one directional or poi
     --lighting directional --max-objects 1 "${COMMON[@]}"
 }
 
+field_data() {  # capture scenes: 192 perspective + 192 orthographic to train on (seeds 20/21, 10 images), 20 + 20 held
+  # out (1010/1011, 16 images); then the first data (render; complete scenes are skipped)
+  $RUN render "$RUNS/data/train_fieldpersp" --scenes 192 --seed 20 --images 10 --capture "${COMMON[@]}" &
+  $RUN render "$RUNS/data/train_fieldortho" --scenes 192 --seed 21 --images 10 --capture --orthographic "${COMMON[@]}"
+  wait %1
+  $RUN render "$RUNS/data/test_fieldpersp" --scenes "$TEST_SCENES" --seed 1010 --images 16 --capture "${COMMON[@]}" &
+  $RUN render "$RUNS/data/test_fieldortho" --scenes "$TEST_SCENES" --seed 1011 --images 16 --capture --orthographic \
+    "${COMMON[@]}"
+  wait %1
+  render
+}
+
 DATA=(--data "$RUNS/data/train_persp" --data "$RUNS/data/train_ortho")
+FIELD_DATA=(--data "$RUNS/data/train_fieldpersp" --data "$RUNS/data/train_fieldortho")
 CAPTURE_DATA=(--data "$RUNS/data/train_cap_persp" --data "$RUNS/data/train_cap_ortho")
 # One PS budget for all three ablations (same data, steps, batch, pixels, schedule, seed).
 PS=(--steps "$STEPS" --batch-size 4 --image-size 64 --pixel-samples 512 --lr 4e-4 --decay-every 8 --lr-decay 0.8
@@ -89,6 +107,31 @@ capture_prior() {  # the finished prior run, continued in a copy on twice the sc
   [ -d "$RUNS/dual_prior_capture" ] || cp -r "$RUNS/dual_prior" "$RUNS/dual_prior_capture"
   $RUN train "${DATA[@]}" "${CAPTURE_DATA[@]}" --preset demo --out "$RUNS/dual_prior_capture" \
     --init "$RUNS/pretrain/backbone.safetensors" --init-projector "${PS[@]}" --steps "$CAPTURE_STEPS" --decay-every 4
+}
+
+field() {  # the shipped model, fine-tuned on the capture scenes beside the first data: 4-10 images per scene, the
+  # learning rate the prior run ended at (2e-4), x0.8 every epoch (160 steps); the run starts from the shipped weights
+  # once and then resumes from its own checkpoints
+  $RUN train "${DATA[@]}" "${FIELD_DATA[@]}" --preset demo --out "$RUNS/field" \
+    --init "$REPO/geoprior/weights/demo.safetensors" --steps "$FIELD_STEPS" --batch-size 4 --image-size 64 \
+    --pixel-samples 512 --lr 2e-4 --decay-every 1 --lr-decay 0.8 --warmup-epochs 0.1 --num-images 4-10 --val-every 0 \
+    --ckpt-every 25 --workers 0 --threads "$THREADS" --seed 0 --no-progress --resume ${NO_ESTIMATE[@]+"${NO_ESTIMATE[@]}"}
+}
+
+eval_field() {  # the fine-tuned model against the shipped one: Table 4's and the capture scenes' held-out sets
+  # ($RUNS/table_field.md), then the real captures (network and network + stage; $RUNS/real_dev_{shipped,field}.md)
+  local d="$RUNS/data" candidate="$RUNS/field/candidate"
+  mkdir -p "$candidate"
+  cp "$RUNS/field/model.safetensors" "$candidate/demo.safetensors"
+  cp "$REPO/geoprior/weights/demo.json" "$candidate/demo.json"  # the shipped inference settings
+  $RUN ablation --test "$d/test_persp" --test "$d/test_ortho" --test "$d/test_fieldpersp" --test "$d/test_fieldortho" \
+    --run "shipped demo model today=$REPO/geoprior/weights/demo.safetensors" --run "fine-tuned for the field=$RUNS/field" \
+    --k "$KS" --threads "$THREADS" --out "$RUNS/table_field"
+  local real=${REAL_DEV:-$REPO/../shared/real_dev/diligent_crop}
+  nice -n 19 $PY "$REPO/benchmarks/real_dev.py" --data "$real" --threads "$THREADS" --no-timing \
+    > "$RUNS/real_dev_shipped.md"
+  nice -n 19 $PY "$REPO/benchmarks/real_dev.py" --data "$real" --threads "$THREADS" --no-timing \
+    --checkpoint "$candidate/demo.safetensors" > "$RUNS/real_dev_field.md"
 }
 
 train() {  # three processes side by side: (pretrain, then prior), light, random
@@ -148,9 +191,10 @@ PYEOF
 
 for stage in "${stages[@]}"; do
   case "$stage" in
-    render|pretrain|light|random|prior|train|eval|ship|capture|capture_prior|eval_capture) echo "[$(date -u +%H:%M:%S)] stage $stage"; "$stage" ;;
+    render|pretrain|light|random|prior|train|eval|ship|capture|capture_prior|eval_capture|field_data|field|eval_field)
+      echo "[$(date -u +%H:%M:%S)] stage $stage"; "$stage" ;;
     *) echo "unknown stage $stage (render pretrain light random prior train eval ship capture capture_prior" \
-            "eval_capture)" >&2; exit 2 ;;
+            "eval_capture field_data field eval_field)" >&2; exit 2 ;;
   esac
 done
 echo "[$(date -u +%H:%M:%S)] done: ${stages[*]}"

@@ -35,6 +35,7 @@ from geoprior.render import (
     scene_rng,
     write_scene,
 )
+from geoprior.render.scene import CAPTURE
 from geoprior.render.shapes import PROCEDURAL_SHAPES
 from geoprior.render.writer import parse_shard, shard_indices
 
@@ -163,6 +164,43 @@ def test_lighting_modes_and_object_count_are_chosen() -> None:
     for bad in ((), ("sun",), ("point", "point")):
         with pytest.raises(ValueError, match="lighting modes"):
             RenderConfig(lighting=bad)
+
+
+def test_capture_scenes_are_lit_like_diligent() -> None:
+    config = RenderConfig(size=24, num_images=16, capture=True)
+    specs = [sample_scene(scene_rng(4, i), config) for i in range(8)]
+    lights = [image[0] for spec in specs for image in spec.lights]
+    assert {len(spec.objects) for spec in specs} == {1}
+    assert all(len(image) == 1 for spec in specs for image in spec.lights)
+    assert {light.kind for light in lights} == {"directional"}
+    tilt = np.degrees(np.arccos([light.direction[2] for light in lights]))
+    assert tilt.max() <= CAPTURE.max_angle_deg + 1e-6 and tilt.max() > 30
+    strengths = np.array([light.intensity for light in lights])
+    lo, hi = CAPTURE.intensity_range
+    assert strengths.min() >= lo and strengths.max() <= hi and strengths.std() / strengths.mean() > 0.35
+    exposures = [spec.meta["exposure"] for spec in specs]
+    assert all(CAPTURE.exposure_range[0] <= e <= CAPTURE.exposure_range[1] for e in exposures)
+    assert len(set(exposures)) == len(exposures)
+    plain = sample_scene(scene_rng(4, 0), RenderConfig(size=24, num_images=16))
+    assert "exposure" not in plain.meta  # the other profiles draw as before
+    with pytest.raises(ValueError, match="capture scenes fix their own lighting"):
+        RenderConfig(capture=True, lighting=("point",))
+
+
+def test_cli_capture_writes_dark_exposed_scenes(tmp_path: Path) -> None:
+    out = tmp_path / "cap"
+    code = cli_main(["render", str(out), "--scenes", "1", "--size", "24", "--images", "4", "--spp", "4",
+                     "--max-depth", "2", "--capture", "--variant", VARIANT])
+    assert code == 0
+    scene = out / "scene_000000.data"
+    meta = json.loads((scene / "scene.json").read_text())
+    images = np.stack([cv2.imread(str(scene / f"L{k:02d}.png"), cv2.IMREAD_UNCHANGED) for k in range(4)])
+    mask = cv2.imread(str(scene / "mask.png"), cv2.IMREAD_UNCHANGED) > 0
+    level = np.percentile(images[:, mask].astype(np.float64) / 65535, 99.9)
+    assert abs(level - meta["exposure"]) < 0.02  # the 99.9th percentile sits at the drawn exposure, not 0.75
+    with pytest.raises(SystemExit, match="--capture fixes the lighting"):
+        cli_main(["render", str(tmp_path / "bad"), "--scenes", "1", "--capture", "--max-objects", "2"])
+    assert not (tmp_path / "bad").exists()
 
 
 def test_cli_lighting_and_max_objects(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

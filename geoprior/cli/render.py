@@ -76,7 +76,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         help="per-image lighting modes to draw from, comma-separated, out of directional, point, "
                              "environment, mixed (default: all four); directional,point looks like a dark-room "
                              "capture")
-    parser.add_argument("--max-objects", type=int, default=3, help="at most this many objects per scene (default 3)")
+    parser.add_argument("--max-objects", type=int, default=None,
+                        help="at most this many objects per scene (default 3)")
+    parser.add_argument("--capture", action="store_true",
+                        help="scenes like a dark-room capture (DiLiGenT): one object, one distant light per image "
+                             "within 50 degrees of the view axis, intensities varying 0.35-2.4, dark exposure; not "
+                             "with --lighting or --max-objects")
     parser.set_defaults(func=run)
     return parser
 
@@ -90,10 +95,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.scenes < 0:
         raise SystemExit(f"--scenes must be >= 0, got {args.scenes}")
+    if args.capture and (args.lighting or args.max_objects is not None):
+        raise SystemExit("--capture fixes the lighting (one directional light per image) and the objects (one): "
+                         "leave out --lighting and --max-objects")
     config = RenderConfig(
         size=args.size, num_images=args.images, spp=args.spp, focal_range=args.focal_range,
         orthographic=args.orthographic, max_depth=args.max_depth, sensor=args.sensor,
-        max_objects=args.max_objects, **({"lighting": args.lighting} if args.lighting else {}),
+        max_objects=3 if args.max_objects is None else args.max_objects, capture=args.capture,
+        **({"lighting": args.lighting} if args.lighting else {}),
         meshes=tuple(list_mesh_files(args.meshes)) if args.meshes else (),
         hdris=tuple(list_hdri_files(args.hdris)) if args.hdris else (),
     )

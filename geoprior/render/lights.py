@@ -154,6 +154,8 @@ def sample_lighting(
     modes: tuple[str, ...] = LIGHTING_MODES,
     mode_probs: tuple[float, ...] | None = None,
     max_angle_deg: float = 75.0,
+    intensity_range: tuple[float, float] = (0.6, 1.4),
+    log_intensity: bool = False,
 ) -> list[list[Light]]:
     """Lights for each of ``num_images`` images (camera frame, scene centre at (0, 0, -scene_distance)).
 
@@ -161,7 +163,8 @@ def sample_lighting(
     environment under a random rotation, or a mix (1-3 directional/point lights, plus the environment half the
     time). The scene's environment is one procedural map (seeded) or, when ``hdris`` is given, one of those files.
     Directions lie within ``max_angle_deg`` of the viewing axis. ``modes``: the modes drawn from, with
-    ``mode_probs`` (None: their :data:`MODE_WEIGHTS`).
+    ``mode_probs`` (None: their :data:`MODE_WEIGHTS`). Directional and point intensities are uniform over
+    ``intensity_range``, or log-uniform with ``log_intensity`` (as a capture's LEDs vary: DiLiGenT's span 0.4-2.3).
     """
     check_lighting_modes(modes)
     if mode_probs is None:
@@ -172,15 +175,21 @@ def sample_lighting(
     source = str(hdris[int(rng.integers(len(hdris)))]) if hdris else "procedural"
     env_seed = int(rng.integers(2**31))
     centre = np.array([0.0, 0.0, -scene_distance])
+    lo, hi = intensity_range
+    if not 0 < lo <= hi:
+        raise ValueError(f"intensity range needs 0 < lo <= hi, got {intensity_range}")
+
+    def intensity() -> float:
+        return float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if log_intensity else float(rng.uniform(lo, hi))
 
     def directional() -> Light:
-        return Light("directional", float(rng.uniform(0.6, 1.4)), _light_colour(rng),
+        return Light("directional", intensity(), _light_colour(rng),
                      direction=tuple(float(v) for v in sample_cone(rng, max_angle_deg)))
 
     def point() -> Light:
         direction = sample_cone(rng, max_angle_deg)
         position = centre + rng.uniform(1.5, 4.0) * scene_radius * direction
-        return Light("point", float(rng.uniform(0.6, 1.4)), _light_colour(rng),
+        return Light("point", intensity(), _light_colour(rng),
                      direction=tuple(float(v) for v in direction), position=tuple(float(v) for v in position))
 
     def environment(strength: float) -> Light:

@@ -103,13 +103,30 @@ def choose_variant(requested: str = "auto") -> str:
 
 
 @dataclass(frozen=True)
+class CaptureProfile:
+    """How capture scenes (``RenderConfig.capture``) are drawn, after DiLiGenT's set-up: one directional light per
+    image within ``max_angle_deg`` of the view axis (DiLiGenT's: 4-43 degrees), intensities log-uniform over
+    ``intensity_range`` (DiLiGenT's: 0.36-2.3 relative, spread 0.48), and a dark exposure: the scene's 99.9th
+    percentile maps to a level log-uniform over ``exposure_range`` (DiLiGenT's 8-bit crops: 0.15-1.0)."""
+
+    max_angle_deg: float = 50.0
+    intensity_range: tuple[float, float] = (0.35, 2.4)
+    exposure_range: tuple[float, float] = (0.15, 0.9)
+
+
+CAPTURE = CaptureProfile()
+
+
+@dataclass(frozen=True)
 class RenderConfig:
     """What to generate. size: image side in pixels; focal_range in mm (36 mm sensor) unless ``orthographic``;
     meshes/hdris: user files (None: procedural only); mesh_prob: chance an object is a user mesh when meshes are
     given; max_objects: at most this many objects per scene; lighting: the per-image lighting modes drawn from
     (:data:`~geoprior.render.lights.LIGHTING_MODES`, e.g. ``("directional", "point")`` for a dark-room capture);
     max_depth: path length (2 = direct light only); sensor: draw a :class:`~geoprior.render.sensor.SensorModel`
-    per scene (noise, 8/16-bit quantisation, soft mask edges) that the writer applies."""
+    per scene (noise, 8/16-bit quantisation, soft mask edges) that the writer applies; capture: scenes like a
+    dark-room capture (:data:`CAPTURE`: one object, one distant light per image; ``lighting`` and ``max_objects``
+    must be left at their defaults)."""
 
     size: int = 128
     num_images: int = 10
@@ -125,9 +142,13 @@ class RenderConfig:
     texture_prob: float = 0.5
     sensor: bool = False
     lighting: tuple[str, ...] = LIGHTING_MODES
+    capture: bool = False
 
     def __post_init__(self) -> None:
         check_lighting_modes(self.lighting)
+        if self.capture and (self.lighting != LIGHTING_MODES or self.max_objects != 3):
+            raise ValueError("capture scenes fix their own lighting (one directional light per image) and objects (one)"
+                             "; leave lighting and max_objects at their defaults")
         if self.size < 8:
             raise ValueError(f"size must be >= 8 pixels, got {self.size}")
         if self.num_images < 1 or self.spp < 1 or self.max_objects < 1:
@@ -237,7 +258,8 @@ def _bounding_sphere(placed: list[tuple[float, np.ndarray]]) -> tuple[np.ndarray
 def sample_scene(rng: np.random.Generator, config: RenderConfig) -> SceneSpec:
     """Draw a random scene: 1 object (half the scenes) or 2..max_objects, each a procedural shape or a user mesh,
     randomly rotated, with its own principled material; a camera that frames them; per-image lights."""
-    num = 1 if config.max_objects == 1 or rng.uniform() < 0.5 else int(rng.integers(2, config.max_objects + 1))
+    single = config.max_objects == 1 or config.capture
+    num = 1 if single or rng.uniform() < 0.5 else int(rng.integers(2, config.max_objects + 1))
     objects = []
     for scale, centre in _place_objects(rng, num):
         use_file = bool(config.meshes) and rng.uniform() < config.mesh_prob
@@ -253,10 +275,15 @@ def sample_scene(rng: np.random.Generator, config: RenderConfig) -> SceneSpec:
     focal = None if config.orthographic else sample_focal(rng, config.focal_range)
     camera = frame_camera(centre, radius, (config.size, config.size), focal_mm=focal,
                           margin=float(rng.uniform(1.02, 1.15)))
+    capture = {"modes": ("directional",), "max_angle_deg": CAPTURE.max_angle_deg,
+               "intensity_range": CAPTURE.intensity_range, "log_intensity": True} if config.capture else {}
     lights = sample_lighting(rng, config.num_images, scene_distance=camera.distance, scene_radius=radius,
-                             hdris=list(config.hdris) or None, modes=config.lighting)
+                             hdris=list(config.hdris) or None, **{"modes": config.lighting, **capture})
     seeds = tuple(int(s) for s in rng.integers(2**31, size=config.num_images))
     meta = {"sensor": sample_sensor(rng).to_json()} if config.sensor else {}  # drawn last: other draws unchanged
+    if config.capture:
+        lo, hi = CAPTURE.exposure_range
+        meta["exposure"] = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
     return SceneSpec(camera, tuple(objects), tuple(tuple(light) for light in lights), config.spp, config.max_depth,
                      seeds, tessellation=tessellation_for(config.size), meta=meta)
 

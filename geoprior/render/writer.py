@@ -5,7 +5,8 @@ Layout (read by ``geoprior.io.read_ps_folder`` and the training loader)::
     OUT/
       scene_000000.data/
         L00.png ... L{K-1}.png  16-bit RGB PNG, linear radiance * radiance_scale (one scale per scene, so relative
-                                light intensities are kept; the 99.9-th percentile of object pixels maps to 0.75);
+                                light intensities are kept; the 99.9-th percentile of object pixels maps to 0.75, or
+                                to scene.json's ``exposure`` for capture scenes);
                                 with a ``sensor`` in scene.json (``--sensor``): noisy, 8- or 16-bit
                                 (:mod:`geoprior.render.sensor`)
         gt_normal.png           16-bit RGB, round((n + 1) / 2 * 65535), camera-frame normals in DiLiGenT axes
@@ -124,7 +125,7 @@ def write_scene(
     tmp = root / PARTIAL_DIR / f"{final.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
     try:
-        images, scale = scale_images(result.images, result.mask)
+        images, scale = scale_images(result.images, result.mask, target=spec.meta.get("exposure", 0.75))
         if "sensor" in spec.meta:
             stored, mask_png = apply_sensor(images, result.mask, SensorModel(**spec.meta["sensor"]))
         else:
