@@ -11,12 +11,14 @@ network, the default (auto), the stage forced on, and the worst scene of auto ag
     python benchmarks/real_dev.py [--data ../shared/real_dev/diligent_crop] [--ks 1,4,16] [--seeds 0] [--threads 2]
     python benchmarks/real_dev.py --renders DIR [DIR ...]
     python benchmarks/real_dev.py --checkpoint RUN/demo.safetensors   # another model (sidecar RUN/demo.json)
+    python benchmarks/real_dev.py --json figures.json                   # the tables' figures, for a script
 
 Not a test: pytest never collects this folder.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -44,12 +46,14 @@ def _blob_timing(predictor: Predictor, folder: Path) -> tuple[float, float, floa
     return network, total, float(result.mae), bool(result.refinement and result.refinement.applied)
 
 
-def _table(predictor: Predictor, data: Path, ks: list[int], seed: int) -> None:
-    """Print the table of one image draw (``seed``): network, network + stage (auto), calibrated least squares."""
+def _table(predictor: Predictor, data: Path, ks: list[int], seed: int) -> dict[str, dict[str, list[float]]]:
+    """Print the table of one image draw (``seed``): network, network + stage (auto), calibrated least squares.
+    Returns {object or "mean": {"K=k": [network, auto, least squares]}} (NaN where least squares cannot run)."""
     print(f"\nseed {seed}\n")
     print("| object | K | network (°) | network + stage, auto (°) | stage applied | calibrated LS (°) |")
     print("|---|---:|---:|---:|---|---:|")
     sums: dict[int, np.ndarray] = {k: np.zeros(3) for k in ks}
+    figures: dict[str, dict[str, list[float]]] = {}
     for name in OBJECTS:
         obj = read_object(data / name)
         for k in ks:
@@ -66,10 +70,13 @@ def _table(predictor: Predictor, data: Path, ks: list[int], seed: int) -> None:
                 print(f"<!-- {name} K={k}: {refinement.reason}; depth scale {refinement.depth_scale:.2f} from {scale}; "
                       f"{time.perf_counter() - start:.1f} s -->", flush=True)
             sums[k] += [net.mae, auto.mae, ls]
+            figures.setdefault(name, {})[f"K={k}"] = [float(net.mae), float(auto.mae), float(ls)]
     for k in ks:
         mean = sums[k] / len(OBJECTS)
         ls = "n/a" if np.isnan(mean[2]) else f"{mean[2]:.2f}"
         print(f"| **mean** | {k} | {mean[0]:.2f} | {mean[1]:.2f} | | {ls} |")
+        figures.setdefault("mean", {})[f"K={k}"] = [float(v) for v in mean]
+    return figures
 
 
 def _render_rows(predictor: Predictor, folders: list[Path]) -> None:
@@ -104,6 +111,8 @@ def main() -> None:
                              "the inference settings")
     parser.add_argument("--no-timing", action="store_true", help="skip the 512² blob timing row")
     parser.add_argument("--renders", type=Path, nargs="+", help="folders of rendered scenes: their rows only")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="also write the tables' figures: {seed: {object or mean: {K=k: [network, auto, LS]}}}")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model, _ = load_model(args.checkpoint)
@@ -112,8 +121,9 @@ def main() -> None:
         _render_rows(predictor, args.renders)
         return
     ks = [int(k) for k in args.ks.split(",")]
-    for seed in (int(s) for s in args.seeds.split(",")):
-        _table(predictor, args.data, ks, seed)
+    tables = {seed: _table(predictor, args.data, ks, int(seed)) for seed in args.seeds.split(",")}
+    if args.json is not None:
+        args.json.write_text(json.dumps(tables, indent=1) + "\n")  # NaN (no least squares below 3 images) as NaN
     if not args.no_timing:
         import tempfile
         with tempfile.TemporaryDirectory() as tmp:

@@ -21,7 +21,9 @@
 # STEPS (PS steps of each ablation), PRE_STEPS (geometry pretraining steps), THREADS (torch threads per process:
 # 1 by default, since on a loaded 2-core machine two OpenMP threads per process ran 10x slower than one),
 # TRAIN_SCENES / TEST_SCENES (per camera type), KS (the image counts the tables score, default 1,2,4,8,16),
-# ESTIMATE (0: skip each training run's memory estimate before its first step; default 1).
+# ESTIMATE (0: skip each training run's memory estimate before its first step; default 1); for the field stages
+# FIELD_STEPS (1500), FIELD_SIZE (128: the side of the capture scenes and of the fine-tune's crops), FIELD_SCENES
+# (128 per camera type) and REAL_DEV.
 set -euo pipefail
 
 PY=${PY:-python}
@@ -29,7 +31,9 @@ RUNS=${RUNS:-demo_runs}
 STEPS=${STEPS:-800}
 PRE_STEPS=${PRE_STEPS:-3000}
 CAPTURE_STEPS=${CAPTURE_STEPS:-2400}
-FIELD_STEPS=${FIELD_STEPS:-600}
+FIELD_STEPS=${FIELD_STEPS:-1500}
+FIELD_SIZE=${FIELD_SIZE:-128}
+FIELD_SCENES=${FIELD_SCENES:-128}
 THREADS=${THREADS:-1}
 TRAIN_SCENES=${TRAIN_SCENES:-128}
 TEST_SCENES=${TEST_SCENES:-20}
@@ -67,10 +71,13 @@ capture() {  # like a capture in a dark room: one object, one directional or poi
     --lighting directional --max-objects 1 "${COMMON[@]}"
 }
 
-field_data() {  # capture scenes: 192 perspective + 192 orthographic to train on (seeds 20/21, 10 images), 20 + 20 held
-  # out (1010/1011, 16 images); then the first data (render; complete scenes are skipped)
-  $RUN render "$RUNS/data/train_fieldpersp" --scenes 192 --seed 20 --images 10 --capture "${COMMON[@]}" &
-  $RUN render "$RUNS/data/train_fieldortho" --scenes 192 --seed 21 --images 10 --capture --orthographic "${COMMON[@]}"
+field_data() {  # capture scenes to train on: FIELD_SCENES perspective + as many orthographic (seeds 20/21, 10 images,
+  # FIELD_SIZE²), TEST_SCENES + TEST_SCENES held out (1010/1011, 16 images, 64²); then the first data (render;
+  # complete scenes are skipped)
+  local big=(--size "$FIELD_SIZE" --spp 16 --variant scalar_rgb --sensor)
+  $RUN render "$RUNS/data/train_fieldpersp" --scenes "$FIELD_SCENES" --seed 20 --images 10 --capture "${big[@]}" &
+  $RUN render "$RUNS/data/train_fieldortho" --scenes "$FIELD_SCENES" --seed 21 --images 10 --capture --orthographic \
+    "${big[@]}"
   wait %1
   $RUN render "$RUNS/data/test_fieldpersp" --scenes "$TEST_SCENES" --seed 1010 --images 16 --capture "${COMMON[@]}" &
   $RUN render "$RUNS/data/test_fieldortho" --scenes "$TEST_SCENES" --seed 1011 --images 16 --capture --orthographic \
@@ -109,29 +116,71 @@ capture_prior() {  # the finished prior run, continued in a copy on twice the sc
     --init "$RUNS/pretrain/backbone.safetensors" --init-projector "${PS[@]}" --steps "$CAPTURE_STEPS" --decay-every 4
 }
 
-field() {  # the shipped model, fine-tuned on the capture scenes beside the first data: 4-10 images per scene, the
-  # learning rate the prior run ended at (2e-4), x0.8 every epoch (160 steps); the run starts from the shipped weights
-  # once and then resumes from its own checkpoints
+field() {  # the shipped model, fine-tuned on the capture scenes beside the first data, every scene at FIELD_SIZE² (the
+  # 64² ones upsampled): the decoder then sees pixels finer than the 64² context, as it does on a real photograph;
+  # 4-10 images per scene, the learning rate the prior run ended at (2e-4), x0.8 every epoch (156 steps); the run
+  # starts from the shipped weights once and then resumes from its own checkpoints
   $RUN train "${DATA[@]}" "${FIELD_DATA[@]}" --preset demo --out "$RUNS/field" \
-    --init "$REPO/geoprior/weights/demo.safetensors" --steps "$FIELD_STEPS" --batch-size 4 --image-size 64 \
+    --init "$REPO/geoprior/weights/demo.safetensors" --steps "$FIELD_STEPS" --batch-size 4 --image-size "$FIELD_SIZE" \
     --pixel-samples 512 --lr 2e-4 --decay-every 1 --lr-decay 0.8 --warmup-epochs 0.1 --num-images 4-10 --val-every 0 \
     --ckpt-every 25 --workers 0 --threads "$THREADS" --seed 0 --no-progress --resume ${NO_ESTIMATE[@]+"${NO_ESTIMATE[@]}"}
 }
 
-eval_field() {  # the fine-tuned model against the shipped one: Table 4's and the capture scenes' held-out sets
-  # ($RUNS/table_field.md), then the real captures (network and network + stage; $RUNS/real_dev_{shipped,field}.md)
-  local d="$RUNS/data" candidate="$RUNS/field/candidate"
-  mkdir -p "$candidate"
-  cp "$RUNS/field/model.safetensors" "$candidate/demo.safetensors"
-  cp "$REPO/geoprior/weights/demo.json" "$candidate/demo.json"  # the shipped inference settings
+eval_field() {  # the fine-tuned model against the shipped one on Table 4's and the capture scenes' held-out sets
+  # ($RUNS/table_field.md)
+  local d="$RUNS/data"
   $RUN ablation --test "$d/test_persp" --test "$d/test_ortho" --test "$d/test_fieldpersp" --test "$d/test_fieldortho" \
     --run "shipped demo model today=$REPO/geoprior/weights/demo.safetensors" --run "fine-tuned for the field=$RUNS/field" \
     --k "$KS" --threads "$THREADS" --out "$RUNS/table_field"
+}
+
+real_field() {  # both on the real captures (network and network + stage; $RUNS/real_dev_{shipped,field}.md; REAL_DEV:
+  # the diligent_crop folder); the fine-tuned weights are scored with the shipped sidecar's inference settings
+  local candidate="$RUNS/field/candidate"
+  mkdir -p "$candidate"
+  cp "$RUNS/field/model.safetensors" "$candidate/demo.safetensors"
+  cp "$REPO/geoprior/weights/demo.json" "$candidate/demo.json"
   local real=${REAL_DEV:-$REPO/../shared/real_dev/diligent_crop}
   nice -n 19 $PY "$REPO/benchmarks/real_dev.py" --data "$real" --threads "$THREADS" --no-timing \
-    > "$RUNS/real_dev_shipped.md"
+    --json "$RUNS/real_dev_shipped.json" > "$RUNS/real_dev_shipped.md"
   nice -n 19 $PY "$REPO/benchmarks/real_dev.py" --data "$real" --threads "$THREADS" --no-timing \
-    --checkpoint "$candidate/demo.safetensors" > "$RUNS/real_dev_field.md"
+    --checkpoint "$candidate/demo.safetensors" --json "$RUNS/real_dev_field.json" > "$RUNS/real_dev_field.md"
+}
+
+ship_field() {  # ship the fine-tuned model only if, at every K, its network is better than the shipped one's on the
+  # real captures (mean of the three) and on the held-out renders (mean of the four sets), Table 4's two sets are no
+  # worse, and the default pipeline (network + stage) on the real captures is no worse at K = 16
+  nice -n 19 $PY - "$RUNS" "$REPO" "$FIELD_STEPS" "$FIELD_SIZE" <<'PYEOF'
+import json, shutil, sys
+from pathlib import Path
+runs, repo, steps, size = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], sys.argv[4]
+table = json.loads((runs / "table_field.json").read_text())["runs"]
+rows = {label.split("=")[0]: r for label, r in table.items()}
+old, new = rows["shipped demo model today"], rows["fine-tuned for the field"]
+real_old, real_new = (json.loads((runs / f"real_dev_{n}.json").read_text())["0"]["mean"] for n in ("shipped", "field"))
+table4 = [t for t in new["by_test"] if Path(t).name in ("test_persp", "test_ortho")]
+why = [f"{k} real captures, network: {real_new[k][0]:.2f} vs {real_old[k][0]:.2f}" for k in real_old
+       if real_new[k][0] >= real_old[k][0]]
+why += [f"{k} held-out renders: {new['mean'][k]:.2f} vs {old['mean'][k]:.2f}" for k in old["mean"]
+        if new["mean"][k] >= old["mean"][k]]
+why += [f"{k} {Path(t).name}: {new['by_test'][t][k]:.2f} vs {old['by_test'][t][k]:.2f}" for t in table4
+        for k in old["mean"] if new["by_test"][t][k] > old["by_test"][t][k]]
+if "K=16" in real_old and real_new["K=16"][1] > real_old["K=16"][1]:
+    why.append(f"K=16 real captures, default: {real_new['K=16'][1]:.2f} vs {real_old['K=16'][1]:.2f}")
+if why or new["note"] != "final":
+    print("not shipping: the fine-tuned model is not better everywhere / not finished:", *why, sep="\n  ")
+    sys.exit(0)
+weights = repo / "geoprior" / "weights"
+sidecar = json.loads((weights / "demo.json").read_text())
+shutil.copyfile(runs / "field" / "model.safetensors", weights / "demo.safetensors")
+sidecar["what"] += (f"; then fine-tuned here on {size}² renders lit like a dark-room capture (geoprior render "
+                    "--capture) beside the first data")
+sidecar["recipe"] += f", then FIELD_STEPS={steps} FIELD_SIZE={size} examples/demo_recipe.sh field_data field"
+sidecar["heldout_mae_deg"] = {k: sum(new["by_test"][t][k] for t in table4) / len(table4) for k in new["mean"]}
+sidecar["real_dev_mae_deg"] = {k: {"network": v[0], "default": v[1]} for k, v in real_new.items()}
+(weights / "demo.json").write_text(json.dumps(sidecar, indent=2) + "\n")
+print("shipped", weights / "demo.safetensors")
+PYEOF
 }
 
 train() {  # three processes side by side: (pretrain, then prior), light, random
@@ -191,10 +240,11 @@ PYEOF
 
 for stage in "${stages[@]}"; do
   case "$stage" in
-    render|pretrain|light|random|prior|train|eval|ship|capture|capture_prior|eval_capture|field_data|field|eval_field)
+    render|pretrain|light|random|prior|train|eval|ship|capture|capture_prior|eval_capture|field_data|field|eval_field|\
+    real_field|ship_field)
       echo "[$(date -u +%H:%M:%S)] stage $stage"; "$stage" ;;
     *) echo "unknown stage $stage (render pretrain light random prior train eval ship capture capture_prior" \
-            "eval_capture field_data field eval_field)" >&2; exit 2 ;;
+            "eval_capture field_data field eval_field real_field ship_field)" >&2; exit 2 ;;
   esac
 done
 echo "[$(date -u +%H:%M:%S)] done: ${stages[*]}"

@@ -33,9 +33,11 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     # the smallest budget that runs every stage: 2-step runs on 2 + 2 scenes, one held-out scene per camera, three
     # image counts, no memory estimate before the first step (tests/test_train_cost.py checks it)
     env = dict(os.environ, PY=sys.executable, RUNS=str(runs), TRAIN_SCENES="2", TEST_SCENES="1", STEPS="2",
-               PRE_STEPS="2", CAPTURE_STEPS="3", KS="1,4,16", ESTIMATE="0")
+               PRE_STEPS="2", CAPTURE_STEPS="3", KS="1,4,16", ESTIMATE="0", FIELD_SCENES="2", FIELD_STEPS="2",
+               FIELD_SIZE="32")
     stages = ["render", "train", "eval",  # "train": (pretrain, then prior) beside light and random, as by default;
-              "capture", "capture_prior", "eval_capture"]  # not "ship": it writes geoprior/weights
+              "capture", "capture_prior", "eval_capture",
+              "field_data", "field", "eval_field"]  # not "ship" (it writes geoprior/weights) nor "real_field" (minutes)
     log = subprocess.run(["bash", str(RECIPE), *stages], env=env, capture_output=True, text=True, timeout=1800)
     logs = "".join(p.read_text()[-1500:] for p in sorted((runs / "logs").glob("*.log")))
     assert log.returncode == 0, log.stdout[-2000:] + log.stderr[-2000:] + logs
@@ -70,3 +72,11 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     assert all(row["note"] == "final" for row in table["runs"].values())
     woodham = json.loads((runs / "table_capture_woodham.json").read_text())["runs"]["least squares (calibrated)"]
     assert set(woodham["mean"]) == {"K=4", "K=16"}  # the scene has 16 images; K = 16 uses all of them
+    field = json.loads((runs / "field" / "config.json").read_text())  # the shipped model, fine-tuned on 32² crops
+    assert field["steps"] == 2 and field["image_size"] == 32 and len(field["data"]) == 4
+    assert field["init"].endswith("demo.safetensors")
+    scenes = [json.loads(p.read_text()) for p in (runs / "data").glob("*_field*/*/scene.json")]
+    assert len(scenes) == 2 * 2 + 2 * 1 and all("exposure" in scene for scene in scenes)
+    assert {light["type"] for scene in scenes for image in scene["lights"] for light in image} == {"directional"}
+    table = json.loads((runs / "table_field.json").read_text())
+    assert len(table["tests"]) == 4 and len(table["runs"]) == 2
