@@ -22,7 +22,7 @@
 # 1 by default, since on a loaded 2-core machine two OpenMP threads per process ran 10x slower than one),
 # TRAIN_SCENES / TEST_SCENES (per camera type), KS (the image counts the tables score, default 1,2,4,8,16),
 # ESTIMATE (0: skip each training run's memory estimate before its first step; default 1); for the field stages
-# FIELD_STEPS (1500), FIELD_SIZE (128: the side of the capture scenes and of the fine-tune's crops), FIELD_SCENES
+# FIELD_STEPS (750), FIELD_SIZE (128: the side of the capture scenes and of the fine-tune's crops), FIELD_SCENES
 # (128 per camera type) and REAL_DEV.
 set -euo pipefail
 
@@ -31,7 +31,7 @@ RUNS=${RUNS:-demo_runs}
 STEPS=${STEPS:-800}
 PRE_STEPS=${PRE_STEPS:-3000}
 CAPTURE_STEPS=${CAPTURE_STEPS:-2400}
-FIELD_STEPS=${FIELD_STEPS:-1500}
+FIELD_STEPS=${FIELD_STEPS:-750}
 FIELD_SIZE=${FIELD_SIZE:-128}
 FIELD_SCENES=${FIELD_SCENES:-128}
 THREADS=${THREADS:-1}
@@ -116,14 +116,23 @@ capture_prior() {  # the finished prior run, continued in a copy on twice the sc
     --init "$RUNS/pretrain/backbone.safetensors" --init-projector "${PS[@]}" --steps "$CAPTURE_STEPS" --decay-every 4
 }
 
+FIELD=(--batch-size 4 --image-size "$FIELD_SIZE" --pixel-samples 512 --lr 2e-4 --decay-every 1 --lr-decay 0.8
+       --warmup-epochs 0.1 --num-images 4-10 --val-every 0 --ckpt-every 25 --workers 0 --threads "$THREADS" --seed 0
+       --no-progress --resume ${NO_ESTIMATE[@]+"${NO_ESTIMATE[@]}"})
+
 field() {  # the shipped model, fine-tuned on the capture scenes beside the first data, every scene at FIELD_SIZE² (the
   # 64² ones upsampled): the decoder then sees pixels finer than the 64² context, as it does on a real photograph;
-  # 4-10 images per scene, the learning rate the prior run ended at (2e-4), x0.8 every epoch (156 steps); the run
+  # 4-10 images per scene, the learning rate the prior run ended at (2e-4), x0.8 every epoch (125 steps); the run
   # starts from the shipped weights once and then resumes from its own checkpoints
   $RUN train "${DATA[@]}" "${FIELD_DATA[@]}" --preset demo --out "$RUNS/field" \
-    --init "$REPO/geoprior/weights/demo.safetensors" --steps "$FIELD_STEPS" --batch-size 4 --image-size "$FIELD_SIZE" \
-    --pixel-samples 512 --lr 2e-4 --decay-every 1 --lr-decay 0.8 --warmup-epochs 0.1 --num-images 4-10 --val-every 0 \
-    --ckpt-every 25 --workers 0 --threads "$THREADS" --seed 0 --no-progress --resume ${NO_ESTIMATE[@]+"${NO_ESTIMATE[@]}"}
+    --init "$REPO/geoprior/weights/demo.safetensors" --steps "$FIELD_STEPS" "${FIELD[@]}"
+}
+
+field_crops() {  # the finished field run, fine-tuned again with half of the samples cropped inside the object
+  # (--interior-crops 0.5), where the outline says nothing and only the shading tells the shape
+  [ -f "$RUNS/field/model.safetensors" ] || { echo "field_crops: run field to its end first" >&2; return 1; }
+  $RUN train "${DATA[@]}" "${FIELD_DATA[@]}" --preset demo --out "$RUNS/field_crops" \
+    --init "$RUNS/field/model.safetensors" --steps "$FIELD_STEPS" --interior-crops 0.5 "${FIELD[@]}"
 }
 
 eval_field() {  # the fine-tuned model against the shipped one on Table 4's and the capture scenes' held-out sets
@@ -240,11 +249,11 @@ PYEOF
 
 for stage in "${stages[@]}"; do
   case "$stage" in
-    render|pretrain|light|random|prior|train|eval|ship|capture|capture_prior|eval_capture|field_data|field|eval_field|\
-    real_field|ship_field)
+    render|pretrain|light|random|prior|train|eval|ship|capture|capture_prior|eval_capture|field_data|field|field_crops|\
+    eval_field|real_field|ship_field)
       echo "[$(date -u +%H:%M:%S)] stage $stage"; "$stage" ;;
     *) echo "unknown stage $stage (render pretrain light random prior train eval ship capture capture_prior" \
-            "eval_capture field_data field eval_field real_field ship_field)" >&2; exit 2 ;;
+            "eval_capture field_data field field_crops eval_field real_field ship_field)" >&2; exit 2 ;;
   esac
 done
 echo "[$(date -u +%H:%M:%S)] done: ${stages[*]}"

@@ -140,6 +140,21 @@ def test_sample_without_augmentation_matches_files(perp_root: Path) -> None:
     torch.testing.assert_close(peak, torch.ones(6), atol=1e-4, rtol=0)
 
 
+def test_interior_crops_hide_the_outline(perp_root: Path) -> None:
+    plain = PSPerpDataset(perp_root, image_size=16, num_images=4, seed=0)
+    inner = PSPerpDataset(perp_root, image_size=16, num_images=4, seed=0, interior_crops=1.0)
+    none = PSPerpDataset(perp_root, image_size=16, num_images=4, seed=0, interior_crops=0.0)
+    for i in range(3):
+        a, b, c = plain[i], inner[i], none[i]
+        assert torch.equal(a["images"], c["images"]) and torch.equal(a["normal"], c["normal"])  # 0: as before
+        assert b["images"].shape == a["images"].shape and b["mask"].mean() > a["mask"].mean()  # more object, less edge
+        inside = b["mask"][0] > 0
+        assert torch.allclose(b["normal"].norm(dim=0)[inside], torch.ones(()), atol=1e-4)
+        assert torch.equal(inner[i]["images"], b["images"])  # still a pure function of the key
+    with pytest.raises(ValueError, match="interior_crops"):
+        SceneDataset([], interior_crops=1.5)
+
+
 def test_wild_mask_from_normal_and_maps(tmp_path: Path) -> None:
     folder = write_wild_scene(tmp_path / "wild", "ball", size=24)
     ds = PSWildDataset(tmp_path / "wild", image_size=24, num_images=3, augment=False,

@@ -37,7 +37,7 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
                FIELD_SIZE="32")
     stages = ["render", "train", "eval",  # "train": (pretrain, then prior) beside light and random, as by default;
               "capture", "capture_prior", "eval_capture",
-              "field_data", "field", "eval_field"]  # not "ship" (it writes geoprior/weights) nor "real_field" (minutes)
+              "field_data", "field", "field_crops", "eval_field"]  # not "ship" (it writes geoprior/weights) nor "real_field" (minutes)
     log = subprocess.run(["bash", str(RECIPE), *stages], env=env, capture_output=True, text=True, timeout=1800)
     logs = "".join(p.read_text()[-1500:] for p in sorted((runs / "logs").glob("*.log")))
     assert log.returncode == 0, log.stdout[-2000:] + log.stderr[-2000:] + logs
@@ -74,7 +74,9 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     assert set(woodham["mean"]) == {"K=4", "K=16"}  # the scene has 16 images; K = 16 uses all of them
     field = json.loads((runs / "field" / "config.json").read_text())  # the shipped model, fine-tuned on 32² crops
     assert field["steps"] == 2 and field["image_size"] == 32 and len(field["data"]) == 4
-    assert field["init"].endswith("demo.safetensors")
+    assert field["init"].endswith("demo.safetensors") and field["interior_crops"] == 0
+    crops = json.loads((runs / "field_crops" / "config.json").read_text())  # the field run, again with inner crops
+    assert crops["init"] == str(runs / "field" / "model.safetensors") and crops["interior_crops"] == 0.5
     scenes = [json.loads(p.read_text()) for p in (runs / "data").glob("*_field*/*/scene.json")]
     assert len(scenes) == 2 * 2 + 2 * 1 and all("exposure" in scene for scene in scenes)
     assert {light["type"] for scene in scenes for image in scene["lights"] for light in image} == {"directional"}

@@ -51,6 +51,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     d.add_argument("--no-augment", dest="augment", action="store_false",
                    help="no flips/transposes, max normalisation only")
     d.add_argument("--colour-swap", action="store_true", help="also permute RGB channels at random")
+    d.add_argument("--interior-crops", type=float, default=0.0, metavar="SHARE",
+                   help="share of training samples cropped to a window inside the object, where only the shading "
+                        "tells the shape (default 0)")
     d.add_argument("--normalisation", default="random", choices=("random", "max", "mean"))
     d.add_argument("--workers", type=int, default=2, help="DataLoader worker processes per rank")
 
@@ -116,7 +119,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         pixel_samples=args.pixel_samples, val_pixel_samples=args.val_pixel_samples, lr=args.lr,
         weight_decay=args.weight_decay, lr_decay=args.lr_decay, decay_every_epochs=args.decay_every,
         warmup_epochs=args.warmup_epochs, epochs=args.epochs, steps=args.steps, seed=args.seed,
-        augment=args.augment, colour_swap=args.colour_swap, normalisation=args.normalisation,
+        augment=args.augment, colour_swap=args.colour_swap, interior_crops=args.interior_crops,
+        normalisation=args.normalisation,
         dropout=args.dropout, init=args.init, init_projector=args.init_projector, freeze=freeze, resume=args.resume,
         ckpt_every=args.ckpt_every,
         log_every=args.log_every, val_every=args.val_every, save_frozen=args.save_frozen, workers=args.workers,

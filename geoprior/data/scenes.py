@@ -257,6 +257,23 @@ def _square_box(mask: np.ndarray) -> tuple[int, int, int]:
     return r0, c0, side
 
 
+#: side of an interior crop, as a fraction of the frame's shorter side
+INTERIOR_CROP_FRACTION = (0.3, 0.6)
+
+
+def _interior_box(mask: np.ndarray, rng: np.random.Generator) -> tuple[int, int, int] | None:
+    """(row0, col0, side) of a square window of :data:`INTERIOR_CROP_FRACTION` of the frame, centred on a random
+    object pixel (moved inside the frame): mostly object, so its outline says little and the shading must tell the
+    shape. None when under a quarter of the window is object."""
+    H, W = mask.shape
+    side = max(4, int(round(min(H, W) * rng.uniform(*INTERIOR_CROP_FRACTION))))
+    rows, cols = np.nonzero(mask)
+    i = int(rng.integers(len(rows)))
+    r0 = int(np.clip(rows[i] - side // 2, 0, H - side))
+    c0 = int(np.clip(cols[i] - side // 2, 0, W - side))
+    return (r0, c0, side) if mask[r0:r0 + side, c0:c0 + side].mean() >= 0.25 else None
+
+
 def _resize(array: np.ndarray, size: int, *, smooth: bool) -> np.ndarray:
     """[H, W, C] -> [size, size, C]; ``smooth``: area filter when shrinking, cubic (clipped at 0) when enlarging,
     else nearest (normals, masks, material maps: no mixed values)."""
@@ -287,6 +304,8 @@ class SceneDataset(Dataset):
     mask: float32 {0, 1}, the supervised pixels. normal: float32 unit normals, 0 outside the mask. Each name in
     ``maps`` adds ``sample[name]`` [C, S, S] (zeros where the scene lacks it) and ``sample[name + "_valid"]``.
     ``image_size`` S: square side after a mask-centred square crop and resize (None: keep the scene's size).
+    ``interior_crops``: the share of samples cropped instead to a window inside the object (30-60 % of the frame,
+    then resized to S), where the outline says little and only the shading tells the shape.
     ``num_images``: an int K, a (min, max) range drawn per sample, or None for every image of the scene; a key
     can fix K instead. Indexing takes an int (seed derived from ``seed`` and the index) or a :class:`SceneKey`.
     """
@@ -294,7 +313,7 @@ class SceneDataset(Dataset):
     def __init__(self, scenes: Sequence[SceneFiles], *, image_size: int | None = None,
                  num_images: int | tuple[int, int] | None = (3, 6), augment: bool = True,
                  normalisation: Normalisation = "random", colour_swap: bool = False, maps: Sequence[str] = (),
-                 seed: int = 0) -> None:
+                 interior_crops: float = 0.0, seed: int = 0) -> None:
         unknown = [m for m in maps if m not in MAP_CHANNELS]
         if unknown:
             raise ValueError(f"unknown maps {unknown}; known: {', '.join(MAP_CHANNELS)}")
@@ -304,6 +323,8 @@ class SceneDataset(Dataset):
             raise ValueError(f"num_images must be >= 1, got {num_images}")
         if image_size is not None and image_size < 1:
             raise ValueError(f"image_size must be positive, got {image_size}")
+        if not 0.0 <= interior_crops <= 1.0:
+            raise ValueError(f"interior_crops is a share of the samples, in [0, 1]; got {interior_crops}")
         pick_normalisation(normalisation, np.random.default_rng(0))  # validates the mode
         self.scenes = list(scenes)
         self.image_size = image_size
@@ -311,6 +332,7 @@ class SceneDataset(Dataset):
         self.augment = augment
         self.normalisation = normalisation
         self.colour_swap = colour_swap
+        self.interior_crops = float(interior_crops)
         self.maps = tuple(maps)
         self.seed = seed
 
@@ -374,6 +396,8 @@ class SceneDataset(Dataset):
         maps = {name: _read_map(name, path) for name in self.maps if (path := scene.map_file(name)) is not None}
 
         r0, c0, side = _square_box(mask)
+        if self.interior_crops and rng.uniform() < self.interior_crops:  # no draw without: samples as before
+            r0, c0, side = _interior_box(mask, rng) or (r0, c0, side)
         crop = (slice(r0, r0 + side), slice(c0, c0 + side))
         size = self.image_size or side
         images = np.stack([_resize(im[crop], size, smooth=True) for im in images])

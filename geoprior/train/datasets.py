@@ -23,6 +23,7 @@ def build_datasets(cfg: TrainConfig, maps: Sequence[str] = ()) -> tuple[SceneDat
         train_scenes, val = split_scenes(scenes, cfg.val_fraction, max_val=cfg.max_val_scenes, seed=cfg.seed)
     common: dict[str, Any] = {"image_size": cfg.image_size, "seed": cfg.seed, "maps": tuple(maps)}
     train_set = SceneDataset(train_scenes, num_images=cfg.num_images, augment=cfg.augment,
-                             normalisation=cfg.normalisation, colour_swap=cfg.colour_swap, **common)
+                             normalisation=cfg.normalisation, colour_swap=cfg.colour_swap,
+                             interior_crops=cfg.interior_crops, **common)
     val_set = SceneDataset(val, num_images=None, augment=False, normalisation="max", **common)
     return train_set, val_set

@@ -69,6 +69,7 @@ class TrainConfig:
     seed: int = 0
     augment: bool = True
     colour_swap: bool = False
+    interior_crops: float = 0.0
     normalisation: Literal["max", "mean", "random"] = "random"
     dropout: float | None = None
     init: str | None = None
@@ -127,8 +128,8 @@ _RESUME_FIXED = ("task", "preset", "init", "init_projector", "freeze", "seed", "
 # (batch_size is checked with the number of processes: the global batch must not change, see
 # run_state.load_checkpoint.)
 _RESUME_DATA = ("data", "layout", "val_data", "val_fraction", "image_size", "num_images",
-                "pixel_samples", "augment", "colour_swap", "normalisation", "lr", "weight_decay", "lr_decay",
-                "decay_every_epochs", "warmup_epochs")
+                "pixel_samples", "augment", "colour_swap", "interior_crops", "normalisation", "lr", "weight_decay",
+                "lr_decay", "decay_every_epochs", "warmup_epochs")
 
 
 def check_resume_config(saved: Mapping[str, Any], cfg: TrainConfig, path: Path) -> None:
