@@ -135,38 +135,43 @@ field_crops() {  # the finished field run, fine-tuned again with half of the sam
     --init "$RUNS/field/model.safetensors" --steps "$FIELD_STEPS" --interior-crops 0.5 "${FIELD[@]}"
 }
 
-eval_field() {  # the fine-tuned model against the shipped one on Table 4's and the capture scenes' held-out sets
-  # ($RUNS/table_field.md)
-  local d="$RUNS/data"
+eval_field() {  # the fine-tuned runs (field, and field_crops once it exists) against the shipped model on Table 4's
+  # and the capture scenes' held-out sets ($RUNS/table_field.md)
+  local d="$RUNS/data" runs=(--run "field=$RUNS/field")
+  [ -d "$RUNS/field_crops" ] && runs+=(--run "field_crops=$RUNS/field_crops")
   $RUN ablation --test "$d/test_persp" --test "$d/test_ortho" --test "$d/test_fieldpersp" --test "$d/test_fieldortho" \
-    --run "shipped demo model today=$REPO/geoprior/weights/demo.safetensors" --run "fine-tuned for the field=$RUNS/field" \
-    --k "$KS" --threads "$THREADS" --out "$RUNS/table_field"
+    --run "shipped=$REPO/geoprior/weights/demo.safetensors" "${runs[@]}" --k "$KS" --threads "$THREADS" \
+    --out "$RUNS/table_field"
 }
 
-real_field() {  # both on the real captures (network and network + stage; $RUNS/real_dev_{shipped,field}.md; REAL_DEV:
-  # the diligent_crop folder); the fine-tuned weights are scored with the shipped sidecar's inference settings
-  local candidate="$RUNS/field/candidate"
-  mkdir -p "$candidate"
-  cp "$RUNS/field/model.safetensors" "$candidate/demo.safetensors"
-  cp "$REPO/geoprior/weights/demo.json" "$candidate/demo.json"
-  local real=${REAL_DEV:-$REPO/../shared/real_dev/diligent_crop}
-  nice -n 19 $PY "$REPO/benchmarks/real_dev.py" --data "$real" --threads "$THREADS" --no-timing \
-    --json "$RUNS/real_dev_shipped.json" > "$RUNS/real_dev_shipped.md"
-  nice -n 19 $PY "$REPO/benchmarks/real_dev.py" --data "$real" --threads "$THREADS" --no-timing \
-    --checkpoint "$candidate/demo.safetensors" --json "$RUNS/real_dev_field.json" > "$RUNS/real_dev_field.md"
+real_field() {  # the shipped model and each finished field run on the real captures (network and network + stage;
+  # $RUNS/real_dev_NAME.md and .json; REAL_DEV: the diligent_crop folder), the runs with the shipped inference settings
+  local real=${REAL_DEV:-$REPO/../shared/real_dev/diligent_crop} name
+  local bench=(nice -n 19 $PY "$REPO/benchmarks/real_dev.py" --data "$real" --threads "$THREADS" --no-timing)
+  [ -f "$RUNS/real_dev_shipped.json" ] ||
+    "${bench[@]}" --json "$RUNS/real_dev_shipped.json" > "$RUNS/real_dev_shipped.md"
+  for name in field field_crops; do
+    [ -f "$RUNS/$name/model.safetensors" ] || continue
+    mkdir -p "$RUNS/$name/candidate"
+    cp "$RUNS/$name/model.safetensors" "$RUNS/$name/candidate/demo.safetensors"
+    cp "$REPO/geoprior/weights/demo.json" "$RUNS/$name/candidate/demo.json"
+    "${bench[@]}" --checkpoint "$RUNS/$name/candidate/demo.safetensors" --json "$RUNS/real_dev_$name.json" \
+      > "$RUNS/real_dev_$name.md"
+  done
 }
 
-ship_field() {  # ship the fine-tuned model only if, at every K, its network is better than the shipped one's on the
-  # real captures (mean of the three) and on the held-out renders (mean of the four sets), Table 4's two sets are no
-  # worse, and the default pipeline (network + stage) on the real captures is no worse at K = 16
-  nice -n 19 $PY - "$RUNS" "$REPO" "$FIELD_STEPS" "$FIELD_SIZE" <<'PYEOF'
+ship_field() {  # ship SHIP_RUN (field or field_crops; default field) only if, at every K, its network is better than
+  # the shipped one's on the real captures (mean of the three) and on the held-out renders (mean of the four sets),
+  # Table 4's two sets are no worse, and the default pipeline (network + stage) on the real captures is no worse at
+  # K = 16
+  nice -n 19 $PY - "$RUNS" "$REPO" "${SHIP_RUN:-field}" "$FIELD_STEPS" "$FIELD_SIZE" <<'PYEOF'
 import json, shutil, sys
 from pathlib import Path
-runs, repo, steps, size = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], sys.argv[4]
+runs, repo, name, steps, size = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], sys.argv[4], sys.argv[5]
 table = json.loads((runs / "table_field.json").read_text())["runs"]
-rows = {label.split("=")[0]: r for label, r in table.items()}
-old, new = rows["shipped demo model today"], rows["fine-tuned for the field"]
-real_old, real_new = (json.loads((runs / f"real_dev_{n}.json").read_text())["0"]["mean"] for n in ("shipped", "field"))
+rows = {label.split(" (")[0].split("=")[0]: r for label, r in table.items()}
+old, new = rows["shipped"], rows[name]
+real_old, real_new = (json.loads((runs / f"real_dev_{n}.json").read_text())["0"]["mean"] for n in ("shipped", name))
 table4 = [t for t in new["by_test"] if Path(t).name in ("test_persp", "test_ortho")]
 why = [f"{k} real captures, network: {real_new[k][0]:.2f} vs {real_old[k][0]:.2f}" for k in real_old
        if real_new[k][0] >= real_old[k][0]]
@@ -177,18 +182,20 @@ why += [f"{k} {Path(t).name}: {new['by_test'][t][k]:.2f} vs {old['by_test'][t][k
 if "K=16" in real_old and real_new["K=16"][1] > real_old["K=16"][1]:
     why.append(f"K=16 real captures, default: {real_new['K=16'][1]:.2f} vs {real_old['K=16'][1]:.2f}")
 if why or new["note"] != "final":
-    print("not shipping: the fine-tuned model is not better everywhere / not finished:", *why, sep="\n  ")
+    print(f"not shipping {name}: not better everywhere / not finished:", *why, sep="\n  ")
     sys.exit(0)
 weights = repo / "geoprior" / "weights"
 sidecar = json.loads((weights / "demo.json").read_text())
-shutil.copyfile(runs / "field" / "model.safetensors", weights / "demo.safetensors")
+shutil.copyfile(runs / name / "model.safetensors", weights / "demo.safetensors")
+crops = " with half of the samples cropped inside the object" if name == "field_crops" else ""
 sidecar["what"] += (f"; then fine-tuned here on {size}² renders lit like a dark-room capture (geoprior render "
-                    "--capture) beside the first data")
-sidecar["recipe"] += f", then FIELD_STEPS={steps} FIELD_SIZE={size} examples/demo_recipe.sh field_data field"
+                    f"--capture) beside the first data{crops}")
+stages = "field_data field" + (" field_crops" if name == "field_crops" else "")
+sidecar["recipe"] += f", then FIELD_STEPS={steps} FIELD_SIZE={size} examples/demo_recipe.sh {stages}"
 sidecar["heldout_mae_deg"] = {k: sum(new["by_test"][t][k] for t in table4) / len(table4) for k in new["mean"]}
 sidecar["real_dev_mae_deg"] = {k: {"network": v[0], "default": v[1]} for k, v in real_new.items()}
 (weights / "demo.json").write_text(json.dumps(sidecar, indent=2) + "\n")
-print("shipped", weights / "demo.safetensors")
+print("shipped", name, "as", weights / "demo.safetensors")
 PYEOF
 }
 

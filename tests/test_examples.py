@@ -81,4 +81,4 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     assert len(scenes) == 2 * 2 + 2 * 1 and all("exposure" in scene for scene in scenes)
     assert {light["type"] for scene in scenes for image in scene["lights"] for light in image} == {"directional"}
     table = json.loads((runs / "table_field.json").read_text())
-    assert len(table["tests"]) == 4 and len(table["runs"]) == 2
+    assert len(table["tests"]) == 4 and set(table["runs"]) == {"shipped", "field", "field_crops"}
