@@ -1,11 +1,11 @@
 """Pictures of the default pipeline on real captures, one model per column pair, for ``docs/demo_model.md``.
 
 For each capture: one input image (brightened), the ground truth where there is one, then for every model its
-network's normals (``shading="off"``) and the default pipeline's (``shading="auto"``), K = 16 (8 on the
-LINO-UniPS captures, which have 8), image draw seed 0. Normals coloured as (n + 1) / 2, MAE in each label.
+network's normals (``shading="off"``, "net") and the default pipeline's (``shading="auto"``, "default"), K = 16
+(8 on the LINO-UniPS captures, which have 8), image draw seed 0. Normals coloured as (n + 1) / 2, MAE in each label.
 
-    python benchmarks/field_figure.py --model "today=" --model "fine-tuned=RUN/candidate/demo.safetensors" \
-        --out docs/field_real_dev.png
+    python benchmarks/field_figure.py --model "shipped=" --model "field=RUN/candidate/demo.safetensors" \
+        --out docs/field_real_dev.jpg
 
 ``NAME=`` with no path is the shipped model. Not a test: pytest never collects this folder.
 """
@@ -72,7 +72,7 @@ def main() -> None:
             for mode in ("off", "auto"):
                 result = run_object(obj, "geounips", predictor=predictor, k=k, seed=0, shading=mode)
                 score = f" {result.mae:.1f} deg" if result.mae is not None and np.isfinite(result.mae) else ""
-                what = "network" if mode == "off" else "default"
+                what = "net" if mode == "off" else "default"
                 tiles.append(_tile(_colour(result.normals, result.mask), f"{name}, {what}{score}"))
                 print(f"{capture} {name} {mode}: {score.strip() or 'no GT'}", flush=True)
         rows.append(np.concatenate(tiles, axis=1))

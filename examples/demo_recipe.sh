@@ -23,7 +23,7 @@
 # TRAIN_SCENES / TEST_SCENES (per camera type), KS (the image counts the tables score, default 1,2,4,8,16),
 # ESTIMATE (0: skip each training run's memory estimate before its first step; default 1); for the field stages
 # FIELD_STEPS (750), FIELD_SIZE (128: the side of the capture scenes and of the fine-tune's crops), FIELD_SCENES
-# (128 per camera type) and REAL_DEV.
+# (128 per camera type), CROPS_STEPS (500, field_crops) and REAL_DEV.
 set -euo pipefail
 
 PY=${PY:-python}
@@ -34,6 +34,7 @@ CAPTURE_STEPS=${CAPTURE_STEPS:-2400}
 FIELD_STEPS=${FIELD_STEPS:-750}
 FIELD_SIZE=${FIELD_SIZE:-128}
 FIELD_SCENES=${FIELD_SCENES:-128}
+CROPS_STEPS=${CROPS_STEPS:-500}
 THREADS=${THREADS:-1}
 TRAIN_SCENES=${TRAIN_SCENES:-128}
 TEST_SCENES=${TEST_SCENES:-20}
@@ -132,7 +133,7 @@ field_crops() {  # the finished field run, fine-tuned again with half of the sam
   # (--interior-crops 0.5), where the outline says nothing and only the shading tells the shape
   [ -f "$RUNS/field/model.safetensors" ] || { echo "field_crops: run field to its end first" >&2; return 1; }
   $RUN train "${DATA[@]}" "${FIELD_DATA[@]}" --preset demo --out "$RUNS/field_crops" \
-    --init "$RUNS/field/model.safetensors" --steps "$FIELD_STEPS" --interior-crops 0.5 "${FIELD[@]}"
+    --init "$RUNS/field/model.safetensors" --steps "$CROPS_STEPS" --interior-crops 0.5 "${FIELD[@]}"
 }
 
 eval_field() {  # the fine-tuned runs (field, and field_crops once it exists) against the shipped model on Table 4's
@@ -152,6 +153,7 @@ real_field() {  # the shipped model and each finished field run on the real capt
     "${bench[@]}" --json "$RUNS/real_dev_shipped.json" > "$RUNS/real_dev_shipped.md"
   for name in field field_crops; do
     [ -f "$RUNS/$name/model.safetensors" ] || continue
+    [ "$RUNS/real_dev_$name.json" -nt "$RUNS/$name/model.safetensors" ] && continue  # scored since it last changed
     mkdir -p "$RUNS/$name/candidate"
     cp "$RUNS/$name/model.safetensors" "$RUNS/$name/candidate/demo.safetensors"
     cp "$REPO/geoprior/weights/demo.json" "$RUNS/$name/candidate/demo.json"

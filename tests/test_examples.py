@@ -37,7 +37,8 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
                FIELD_SIZE="32")
     stages = ["render", "train", "eval",  # "train": (pretrain, then prior) beside light and random, as by default;
               "capture", "capture_prior", "eval_capture",
-              "field_data", "field", "field_crops", "eval_field"]  # not "ship" (it writes geoprior/weights) nor "real_field" (minutes)
+              # not "ship" / "ship_field" (they write geoprior/weights) nor "real_field" (minutes)
+              "field_data", "field", "field_crops", "eval_field"]
     log = subprocess.run(["bash", str(RECIPE), *stages], env=env, capture_output=True, text=True, timeout=1800)
     logs = "".join(p.read_text()[-1500:] for p in sorted((runs / "logs").glob("*.log")))
     assert log.returncode == 0, log.stdout[-2000:] + log.stderr[-2000:] + logs
