@@ -34,7 +34,7 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     # image counts, no memory estimate before the first step (tests/test_train_cost.py checks it)
     env = dict(os.environ, PY=sys.executable, RUNS=str(runs), TRAIN_SCENES="2", TEST_SCENES="1", STEPS="2",
                PRE_STEPS="2", CAPTURE_STEPS="3", KS="1,4,16", ESTIMATE="0", FIELD_SCENES="2", FIELD_STEPS="2",
-               FIELD_SIZE="32")
+               CROPS_STEPS="2", FIELD_SIZE="32")
     stages = ["render", "train", "eval",  # "train": (pretrain, then prior) beside light and random, as by default;
               "capture", "capture_prior", "eval_capture",
               # not "ship" / "ship_field" (they write geoprior/weights) nor "real_field" (minutes)
@@ -78,6 +78,7 @@ def test_demo_recipe_runs_every_stage_on_a_tiny_budget(tmp_path: Path):
     assert field["init"].endswith("demo.safetensors") and field["interior_crops"] == 0
     crops = json.loads((runs / "field_crops" / "config.json").read_text())  # the field run, again with inner crops
     assert crops["init"] == str(runs / "field" / "model.safetensors") and crops["interior_crops"] == 0.5
+    assert crops["steps"] == 2
     scenes = [json.loads(p.read_text()) for p in (runs / "data").glob("*_field*/*/scene.json")]
     assert len(scenes) == 2 * 2 + 2 * 1 and all("exposure" in scene for scene in scenes)
     assert {light["type"] for scene in scenes for image in scene["lights"] for light in image} == {"directional"}
