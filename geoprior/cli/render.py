@@ -101,8 +101,8 @@ def run(args: argparse.Namespace) -> int:
     config = RenderConfig(
         size=args.size, num_images=args.images, spp=args.spp, focal_range=args.focal_range,
         orthographic=args.orthographic, max_depth=args.max_depth, sensor=args.sensor,
-        max_objects=3 if args.max_objects is None else args.max_objects, capture=args.capture,
-        **({"lighting": args.lighting} if args.lighting else {}),
+        capture=args.capture, **({"lighting": args.lighting} if args.lighting else {}),
+        **({"max_objects": args.max_objects} if args.max_objects is not None else {}),
         meshes=tuple(list_mesh_files(args.meshes)) if args.meshes else (),
         hdris=tuple(list_hdri_files(args.hdris)) if args.hdris else (),
     )

@@ -102,6 +102,10 @@ def choose_variant(requested: str = "auto") -> str:
 # ---------------------------------------------------------------------------------------------------- description
 
 
+#: objects per scene at most, by default
+MAX_OBJECTS = 3
+
+
 @dataclass(frozen=True)
 class CaptureProfile:
     """How capture scenes (``RenderConfig.capture``) are drawn, after DiLiGenT's set-up: one directional light per
@@ -136,7 +140,7 @@ class RenderConfig:
     meshes: tuple[Path, ...] = ()
     hdris: tuple[Path, ...] = ()
     mesh_prob: float = 0.7
-    max_objects: int = 3
+    max_objects: int = MAX_OBJECTS
     shapes: tuple[str, ...] = tuple(PROCEDURAL_SHAPES)
     max_depth: int = 5
     texture_prob: float = 0.5
@@ -146,7 +150,7 @@ class RenderConfig:
 
     def __post_init__(self) -> None:
         check_lighting_modes(self.lighting)
-        if self.capture and (self.lighting != LIGHTING_MODES or self.max_objects != 3):
+        if self.capture and (self.lighting != LIGHTING_MODES or self.max_objects != MAX_OBJECTS):
             raise ValueError("capture scenes fix their own lighting (one directional light per image) and objects (one)"
                              "; leave lighting and max_objects at their defaults")
         if self.size < 8:
