@@ -19,8 +19,6 @@ from helpers import FAST, run_cli, write_sphere_object
 
 from geoprior.eval.report import build_report
 
-pytest.importorskip("scipy", reason="predict --surface needs scipy")
-
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:

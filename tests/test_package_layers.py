@@ -34,6 +34,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("geoprior.io",),
     ("geoprior.presets",),
     ("geoprior.config", "geoprior.precision", "geoprior.distributed", "geoprior.depth_normals"),
+    ("geoprior.extras",),
     ("geoprior.frames", "geoprior.errors", "geoprior.weights", "geoprior._moved", "geoprior.registry"),
 ]
 #: The public face: it re-exports from every layer and nothing imports it from inside the package.

@@ -10,9 +10,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-pytest.importorskip("scipy", reason="geoprior.surface needs scipy (pip install 'geoprior[surface]')")
-
 from helpers import FAST, angles_deg, run_cli, write_sphere_object
 
 from geoprior.frames import convert_frame, convert_normals
@@ -664,18 +661,28 @@ def test_integrate_warns_loudly_on_float_normals_stored_as_n_plus_1_over_2(
                                atol=1e-3)
 
 
-def test_integrate_without_scipy_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+def test_integrate_without_pyamg_runs_and_says_how_to_speed_it_up(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+        caplog: pytest.LogCaptureFixture) -> None:
+    """issue 37: scipy is core; pyamg (the surface extra) only speeds up large solves, and its absence is said."""
     import sys
 
-    truth = hemisphere(16)
+    from geoprior.extras import MissingExtra
+    from geoprior.surface import linear
+
+    monkeypatch.setitem(sys.modules, "pyamg", None)  # import pyamg -> ImportError, as on the core install
+    monkeypatch.setattr(linear, "_said_no_pyamg", False)
+    monkeypatch.setattr(linear, "_DIRECT_MAX", 100)  # a 24² hemisphere goes past the direct solver's size
+    truth = hemisphere(24)
     np.save(tmp_path / "n.npy", truth.normals)
-    for name in [m for m in sys.modules if m == "scipy" or m.startswith("scipy.")]:
-        monkeypatch.delitem(sys.modules, name)
-    monkeypatch.setitem(sys.modules, "scipy", None)
-    status, _, stderr = run_cli(capsys, "integrate", tmp_path / "n.npy", "-o", tmp_path / "out")
-    assert status == 1 and "needs scipy" in stderr and "Traceback" not in stderr
-    assert not (tmp_path / "out").exists()
+    with caplog.at_level("WARNING"):
+        status, _, stderr = run_cli(capsys, "integrate", tmp_path / "n.npy", "-o", tmp_path / "out",
+                                    "--method", "poisson")
+    assert status == 0, stderr
+    said = [r.getMessage() for r in caplog.records if "pyamg is not installed" in r.getMessage()]
+    assert len(said) == 1 and "geoprior[surface]" in said[0]
+    with pytest.raises(MissingExtra, match=r"pip install 'geoprior\[surface\]'"):
+        linear.SparseSolver("amg")
 
 
 def test_integrate_mesh_colours_as_the_readme_says(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -3,16 +3,13 @@ Cao et al. (ECCV 2022) do: perspective, k = 2, mean absolute depth error in mm a
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
+from fixtures_util import ROOT, shared_file_missing
 
-pytest.importorskip("scipy", reason="geoprior.surface needs scipy (pip install 'geoprior[surface]')")
-
-import importlib.util  # noqa: E402
-
-from fixtures_util import ROOT, shared_file_missing  # noqa: E402
-
-from geoprior.surface import integrate  # noqa: E402
+from geoprior.surface import integrate
 
 _spec = importlib.util.spec_from_file_location("surface_diligent", ROOT / "benchmarks" / "surface_diligent.py")
 _bench = importlib.util.module_from_spec(_spec)  # the benchmark's loader and score, so both measure the same

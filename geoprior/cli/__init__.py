@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 
 from geoprior.checkpoint import CheckpointError
 from geoprior.errors import UsageError
+from geoprior.extras import missing_extra
 from geoprior.io.identity import setting_differences
 from geoprior.models.pretrained import DEMO_WEIGHTS, default_checkpoint, load_model
 
@@ -64,4 +65,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UsageError, CheckpointError, OSError, ValueError, TypeError) as err:
         _logger.debug("failed", exc_info=True)
         print(f"geoprior {args.command}: error: {err}", file=sys.stderr)
+        return 1
+    except ImportError as err:  # an optional extra reached deep inside a command: say which extra to install
+        extra = missing_extra(err)
+        if extra is None:
+            raise  # a core module missing is a broken install, shown as it is
+        _logger.debug("failed", exc_info=True)
+        print(f"geoprior {args.command}: error: {extra}", file=sys.stderr)
         return 1

@@ -20,7 +20,7 @@ from geoprior.errors import UsageError
 from geoprior.frames import FRAMES
 from geoprior.io.images import read_image, read_mask, read_normals
 from geoprior.surface.integrate import METHODS, Surface, integrate
-from geoprior.surface.linear import ConvergenceError, import_scipy
+from geoprior.surface.linear import ConvergenceError
 from geoprior.surface.outputs import SURFACE_FILES, publish_surface, write_surface_outputs
 from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
 
@@ -97,12 +97,6 @@ def _check_output(out: Path, inputs: list[Path], names: list[str], overwrite: bo
 
 
 def _cmd_integrate(args: argparse.Namespace) -> int:
-    try:
-        import_scipy()
-        import OpenEXR  # noqa: F401
-    except ImportError as err:
-        message = str(err) if "scipy" in str(err) else "depth.exr needs the OpenEXR package: pip install OpenEXR"
-        raise UsageError(message) from None
     out = Path(args.output)
     inputs = [Path(p) for p in (args.normals, args.mask, args.colors, args.intrinsics) if p]
     perspective = bool(args.intrinsics) or args.focal is not None

@@ -104,10 +104,6 @@ def _check_surface_options(args: argparse.Namespace) -> None:
     args.intrinsics_matrix = None
     if not args.surface:
         return
-    try:
-        import scipy.sparse  # noqa: F401
-    except ImportError:
-        raise UsageError("--surface needs scipy: pip install 'geoprior[surface]'") from None
     if args.max_iter < 1:
         raise UsageError(f"--max-iter must be >= 1, got {args.max_iter}")
     if not (args.tol > 0 and np.isfinite(args.tol)):
@@ -247,11 +243,6 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     _check_unique_names(objects)
     _check_surface_options(args)
     out = prepare_output(Path(args.output))
-    if "exr" in args.format:
-        try:
-            import OpenEXR  # noqa: F401
-        except ImportError:
-            raise UsageError("--format exr needs the OpenEXR package: pip install OpenEXR") from None
     proc = start_processes(args)
     try:
         predictor, source = make_predictor(args, proc.device)

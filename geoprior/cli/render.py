@@ -10,6 +10,8 @@ import logging
 import time
 from pathlib import Path
 
+from geoprior.extras import require
+
 __all__ = ["register", "run"]
 
 _logger = logging.getLogger(__name__)
@@ -93,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
     from geoprior.render.shapes import list_mesh_files
     from geoprior.render.writer import render_dataset
 
+    require("mitsuba", "geoprior render")  # before any folder is made
     if args.scenes < 0:
         raise SystemExit(f"--scenes must be >= 0, got {args.scenes}")
     if args.capture and (args.lighting or args.max_objects is not None):

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from geoprior.extras import require
 from geoprior.render.camera import Camera, frame_camera, sample_focal, sensor_dict
 from geoprior.render.lights import LIGHTING_MODES, Light, check_lighting_modes, light_dict, sample_lighting
 from geoprior.render.materials import Material, material_dict, sample_material
@@ -82,7 +83,7 @@ def choose_variant(requested: str = "auto") -> str:
     """Set and return the Mitsuba variant. ``"auto"`` probes AUTO_VARIANTS in subprocesses (once per process) and
     falls back to ``scalar_rgb``; any other name is set directly (ValueError if this Mitsuba lacks it)."""
     global _chosen_variant
-    import mitsuba as mi  # lazy
+    mi = require("mitsuba")  # lazy; a message naming the extra when it is missing
 
     if requested == "auto":
         if _chosen_variant is None:

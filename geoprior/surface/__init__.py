@@ -1,7 +1,7 @@
 """From normal maps to depth maps and meshes: cameras, integrators (DCT Poisson, masked least squares, bilateral
-normal integration), mesh building and file writers. Needs scipy (``pip install 'geoprior[surface]'``, which also
-brings pyamg for fast large solves). Normals are in geoprior's frame (x right, y up, z toward the camera);
-:func:`geoprior.frames.convert_normals` converts OpenCV / OpenGL ones.
+normal integration), mesh building and file writers. Runs on the core install (scipy); ``pip install
+'geoprior[surface]'`` adds pyamg for fast large solves. Normals are in geoprior's frame (x right, y up, z toward
+the camera); :func:`geoprior.frames.convert_normals` converts OpenCV / OpenGL ones.
 """
 
 from geoprior.frames import convert_frame, convert_normals

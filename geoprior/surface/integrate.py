@@ -20,7 +20,7 @@ import numpy as np
 
 from geoprior.surface.bini import Scheme, SolveResult, solve_weighted
 from geoprior.surface.grid import PixelGraph
-from geoprior.surface.linear import SparseSolver, import_scipy
+from geoprior.surface.linear import SparseSolver
 from geoprior.surface.normals import BackFacing, check_normals, gradient_field
 from geoprior.surface.poisson import solve_fft
 from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera
@@ -192,7 +192,6 @@ def integrate(
     camera = OrthographicCamera() if camera is None else camera
     if not isinstance(camera, (OrthographicCamera, PerspectiveCamera)):
         raise TypeError(f"camera must be an OrthographicCamera or PerspectiveCamera, got {type(camera).__name__}")
-    import_scipy()
     start = time.perf_counter()
     unit_normals, mask, report = check_normals(normals, mask, camera, source=source, mask_source=mask_source,
                                                back_facing=back_facing)

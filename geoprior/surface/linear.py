@@ -21,9 +21,12 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["AMG_SETUP_ITERATIONS", "ConvergenceError", "SparseSolver", "conjugate_gradients", "import_scipy"]
+from geoprior.extras import require
+
+__all__ = ["AMG_SETUP_ITERATIONS", "ConvergenceError", "SparseSolver", "conjugate_gradients"]
 
 _logger = logging.getLogger(__name__)
+_said_no_pyamg = False  # the warning above is given once per process
 
 Backend = Literal["auto", "direct", "amg", "cg"]
 _DIRECT_MAX = 6_000
@@ -35,17 +38,6 @@ AMG_SETUP_ITERATIONS = 8
 
 class ConvergenceError(RuntimeError):
     """An iterative solve or re-weighting loop stopped before meeting its tolerance."""
-
-
-def import_scipy():
-    """``scipy.sparse`` and ``scipy.sparse.linalg``, or an ImportError saying how to install them."""
-    try:
-        from scipy import sparse
-        from scipy.sparse import linalg
-    except ImportError as err:
-        raise ImportError("surface integration needs scipy: pip install 'geoprior[surface]' (or pip install scipy)"
-                          ) from err
-    return sparse, linalg
 
 
 def _have_pyamg() -> bool:
@@ -108,8 +100,8 @@ class SparseSolver:
     def __init__(self, backend: Backend = "auto", *, rtol: float = 1e-6, maxiter: int | None = None) -> None:
         if backend not in ("auto", "direct", "amg", "cg"):
             raise ValueError(f"solver must be 'auto', 'direct', 'amg' or 'cg', got {backend!r}")
-        if backend == "amg" and not _have_pyamg():
-            raise ImportError("solver='amg' needs pyamg: pip install 'geoprior[surface]' (or pip install pyamg)")
+        if backend == "amg":
+            require("pyamg", "solver='amg'")
         self.backend = backend
         self.rtol, self.maxiter = float(rtol), maxiter
         self._hierarchy = None
@@ -123,7 +115,15 @@ class SparseSolver:
             return self.backend
         if num_unknowns <= _DIRECT_MAX:
             return "direct"
-        return "amg" if _have_pyamg() else "cg"
+        if _have_pyamg():
+            return "amg"
+        global _said_no_pyamg
+        if not _said_no_pyamg:
+            _said_no_pyamg = True
+            _logger.warning("pyamg is not installed: %d unknowns are solved by Jacobi-preconditioned CG, which is "
+                            "slow on large grids; pip install 'geoprior[surface]' for the multigrid solver",
+                            num_unknowns)
+        return "cg"
 
     def solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None = None, *, rtol: float | None = None
               ) -> tuple[np.ndarray, int]:
@@ -133,7 +133,8 @@ class SparseSolver:
             return self._solve(matrix, rhs, x0, self.rtol if rtol is None else float(rtol))
 
     def _solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None, rtol: float) -> tuple[np.ndarray, int]:
-        _, linalg = import_scipy()
+        from scipy.sparse import linalg  # lazy: scipy.sparse costs start-up time
+
         N = rhs.size
         backend = self.resolve(N)
         if backend == "direct":
