@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -22,6 +23,7 @@ from geoprior.eval.metrics import format_error_table
 from geoprior.eval.runner import ObjectRecord, find_objects, iter_dataset, k_label, records_to_json, records_to_table
 from geoprior.eval.saved_runs import saved_runs
 from geoprior.io.identity import object_identity
+from geoprior.io.ownership import refuse_overlap
 from geoprior.predict import Predictor
 
 from .common import (
@@ -91,7 +93,7 @@ def _eval_settings(args: argparse.Namespace, predictor: Predictor | None, source
 def _eval_object(folder: Path, args: argparse.Namespace, predictor: Predictor | None, prior: Any,
                  settings: dict[str, Any], records: Path | None) -> tuple[list[ObjectRecord], bool]:
     """(records of one object's runs, reused from ``--records``); complete records are saved there atomically."""
-    path = records / f"{folder.name}.json" if records is not None else None
+    path = records / f"{Path(os.path.abspath(folder)).name}.json" if records is not None else None
     try:
         settings = object_identity(settings, folder)
         if path is not None and not args.overwrite:
@@ -158,6 +160,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         parent = Path(target).parent
         if not parent.is_dir():
             raise UsageError(f"{target}: the folder {parent} does not exist (nothing was evaluated)")
+    if args.records:
+        refuse_overlap(args.records, [args.dataset, *objects], "--records folder")
     records_dir = prepare_output(Path(args.records)) if args.records else None
     proc = start_processes(args)
     try:

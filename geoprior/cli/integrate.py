@@ -19,6 +19,7 @@ import numpy as np
 from geoprior.errors import UsageError
 from geoprior.frames import FRAMES
 from geoprior.io.images import read_image, read_mask, read_normals
+from geoprior.io.ownership import overlap
 from geoprior.surface.integrate import METHODS, Surface, integrate
 from geoprior.surface.linear import ConvergenceError
 from geoprior.surface.outputs import SURFACE_FILES, publish_surface, write_surface_outputs
@@ -85,9 +86,8 @@ def _check_output(out: Path, inputs: list[Path], names: list[str], overwrite: bo
     files of ours (without --overwrite)."""
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: output path exists and is not a folder")
-    where = out.resolve()
     for path in inputs:
-        if path.resolve().is_relative_to(where):
+        if overlap(out, path.parent) in ("is", "contains"):  # compared by identity: links and case hide nothing
             raise UsageError(f"{out}: the output folder contains the input {path}; write the surface to another folder "
                              "(-o), so that no input is replaced")
     existing = [name for name in names if (out / name).exists()]

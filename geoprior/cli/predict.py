@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,6 +27,16 @@ from geoprior.io.identity import finished_record, object_identity
 from geoprior.io.images import write_error_map, write_tiled_preview
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
 from geoprior.io.objects import PSObject, read_object
+from geoprior.io.ownership import (
+    PENDING,
+    RESULT_FILE,
+    carry_foreign,
+    check_object_names,
+    check_shared_targets,
+    owned_outputs,
+    publish_pending,
+    refuse_overlap,
+)
 from geoprior.predict import Predictor
 from geoprior.shading import MIN_IMAGES, THRESHOLDS
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
@@ -72,8 +83,10 @@ def _preview_stack(obj: PSObject, indices: np.ndarray) -> np.ndarray:
 
 
 def _object_name(folder: Path) -> str:
-    """Output folder name of an object: its folder name without the official ``.data`` suffix."""
-    return folder.name.removesuffix(".data") or folder.name
+    """Output folder name of an object: its folder name without the official ``.data`` suffix (the name of the
+    folder itself, however it is spelt: ``.``, ``obj/sub/..``, ``obj/``)."""
+    name = Path(os.path.abspath(folder)).name
+    return name.removesuffix(".data") or name
 
 
 def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: dict[str, Any]) -> dict[str, Any]:
@@ -141,21 +154,23 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
     name = _object_name(folder)
     dest = out / name
     settings = object_identity(_predict_settings(args, predictor, source), folder)
-    replace = args.overwrite
-    if dest.exists() and not args.overwrite:
+    owned = owned_outputs(dest)  # what an earlier result here wrote; raises for a folder that is not ours
+    if owned is not None and not args.overwrite:
         done = finished_record(dest, settings)
-        if done is not None:
+        if done is not None and not (dest / PENDING).exists():  # files still to move out: not complete
             return done, True
-        replace = True  # ours, with a file missing: redo it
+        # ours, with a file missing (a run stopped half-way): redo it
     obj = read_object(folder)
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
                         protocol=args.protocol, shading=shading_mode_of(args))
     stage = result.refinement
     albedo = stage.albedo if stage is not None else None  # None unless the stage applied
     with staging_folder(dest) as tmp:
-        written = write_layout(tmp, name, result.normals, result.mask, layout=args.layout, frame=args.frame,
-                               formats=args.format, albedo=albedo, root=out,
-                               overwrite=replace)
+        # a shared layout's files (rnb-neus2: OUT/normal/<object>.png) wait in tmp/.pending until result.json,
+        # which records them, is in place: then they are moved out, so a stopped run is still recognised as ours
+        written = [f"../{Path(p).relative_to(tmp / PENDING).as_posix()}" if Path(p).is_absolute() else p
+                   for p in write_layout(tmp, name, result.normals, result.mask, layout=args.layout,
+                                         frame=args.frame, formats=args.format, albedo=albedo, root=tmp / PENDING)]
         if result.error is not None:
             written.append(write_error_map(tmp / "error.png", result.error, 90.0, mask=result.eval_mask).name)
             written.append(write_error_map(tmp / "error30.png", result.error, 30.0, mask=result.eval_mask).name)
@@ -189,8 +204,12 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "surface": _surface_summary(surface_record),
             "outputs": written + ["result.json"],
         }
-        atomic_write_text(tmp / "result.json", json.dumps(record, indent=2) + "\n")
-        commit_folder(tmp, dest, overwrite=replace)
+        atomic_write_text(tmp / RESULT_FILE, json.dumps(record, indent=2) + "\n")
+        check_shared_targets(dest, written, owned)
+        if owned is not None:
+            carry_foreign(dest, tmp, owned)  # a user's own files in OUT/<object>/ stay, byte for byte
+        commit_folder(tmp, dest, overwrite=owned is not None)
+    publish_pending(dest)
     return record, False
 
 
@@ -240,7 +259,10 @@ def _cmd_predict(args: argparse.Namespace) -> int:
                          f"{args.max_images}")
     layout_frame(args.layout, args.frame)  # a frame the layout's tool cannot read is refused before anything runs
     objects = find_objects(args.input)
+    refuse_overlap(args.output, [args.input, *objects])
     _check_unique_names(objects)
+    layout = LAYOUTS[args.layout]
+    check_object_names([_object_name(f) for f in objects], layout.shared_folders, layout.name_suffixes)
     _check_surface_options(args)
     out = prepare_output(Path(args.output))
     proc = start_processes(args)

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from geoprior.extras import require
+from geoprior.io.ownership import refuse_overlap
 
 __all__ = ["register", "run"]
 
@@ -96,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from geoprior.render.writer import render_dataset
 
     require("mitsuba", "geoprior render")  # before any folder is made
+    refuse_overlap(args.out, [p for p in (args.meshes, args.hdris) if p is not None])
     if args.scenes < 0:
         raise SystemExit(f"--scenes must be >= 0, got {args.scenes}")
     if args.capture and (args.lighting or args.max_objects is not None):

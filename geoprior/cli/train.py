@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from geoprior.io.ownership import refuse_overlap
 from geoprior.train import TrainConfig, train
 from geoprior.train.cost import step_cost_report
 
@@ -143,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING,
                             format=f"%(asctime)s [rank {rank}] %(levelname)s %(name)s: %(message)s")
     cfg = config_from_args(args)
+    refuse_overlap(cfg.out, [*cfg.data, *cfg.val_data], "run folder (--out)")
     if rank == 0 and args.estimate:
         warnings, notes = step_cost_report(cfg, _device(cfg.device))
         for line in notes:

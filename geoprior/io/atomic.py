@@ -5,7 +5,8 @@ Every output (normal maps, masks, previews, ``result.json``, tables, ``.safetens
 Guarantees, the same for every caller:
 
 - the data are written to a temporary name unique to this call (``mkstemp`` in the destination folder, so two
-  writers never share one), flushed and ``fsync``-ed before they become visible under the final name;
+  writers never share one; short, whatever the length of the final name), flushed and ``fsync``-ed before they
+  become visible under the final name;
 - the final file gets the mode a plain ``open()`` would give it (``0o666 & ~umask``; folders ``0o777 & ~umask``),
   not the private 0600/0700 of ``mkstemp``/``mkdtemp``;
 - without ``overwrite`` an existing destination is never replaced, and the check is atomic: the file is published
@@ -70,6 +71,12 @@ def _fsync_path(path: Path) -> None:
         os.close(fd)
 
 
+def _short(name: str, limit: int = 32) -> str:
+    """A temporary name's readable part: at most ``limit`` characters of ``name``, so that the temporary name stays
+    well inside the file-name limit whatever the length of the name the user chose."""
+    return name if len(name) <= limit else name[:limit]
+
+
 def publish_file(tmp: Path, path: Path, overwrite: bool) -> None:
     """Give the finished ``tmp`` the name ``path``: os.replace, or os.link (atomic no-overwrite) then unlink."""
     if overwrite:
@@ -103,7 +110,8 @@ def atomic_write(path: PathLike, write: Callable[[Path], None], *, overwrite: bo
         raise FileExistsError(f"{path}: exists; pass overwrite=True (--overwrite) to replace it")
     if not path.parent.is_dir():
         raise FileNotFoundError(f"{path.parent}: output folder does not exist")
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{_short(path.stem)}.",
+                                suffix=f".tmp{_short(path.suffix, 16)}")
     os.close(fd)
     tmp = Path(name)
     try:
@@ -131,7 +139,7 @@ def staging_folder(dest: PathLike) -> Iterator[Path]:
     Use with :func:`commit_folder`: ``with staging_folder(d) as tmp: ...write into tmp...; commit_folder(tmp, d)``.
     """
     dest = Path(dest)
-    tmp = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{dest.name}.partial-"))
+    tmp = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{_short(dest.name)}.partial-"))
     try:
         yield tmp
     finally:
@@ -162,7 +170,7 @@ def commit_folder(tmp: PathLike, dest: PathLike, *, overwrite: bool = False) -> 
             raise
         if not overwrite:
             raise FileExistsError(f"{dest}: exists; pass overwrite=True (--overwrite) to replace it") from None
-        aside = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{dest.name}.old-"))
+        aside = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{_short(dest.name)}.old-"))
         os.rename(dest, aside / dest.name)
         try:
             os.rename(tmp, dest)

@@ -32,20 +32,26 @@ __all__ = ["LAYOUTS", "Layout", "layout_frame", "write_layout"]
 
 @dataclass(frozen=True)
 class Layout:
-    """A layout: its default frame, the frames it accepts, and where its convention is documented."""
+    """A layout: its default frame, the frames it accepts, where its convention is documented, the folders it shares
+    between objects in the output root (an object of such a name is refused) and the suffixes its file names add to
+    an object's name."""
 
     name: str
     frame: str
     frames: tuple[str, ...]
     source: str
+    shared_folders: tuple[str, ...] = ()
+    name_suffixes: tuple[str, ...] = ()
 
 
 LAYOUTS: dict[str, Layout] = {
     "ours": Layout("ours", "diligent", tuple(FRAMES), "geoprior (README, 'Outputs')"),
     "meshroom": Layout("meshroom", "opengl", ("opengl", "opencv"),
-                       "meshroomHub/mrSDMUniPS node outputs; shared psCommon encoding of the Meshroom PS nodes"),
+                       "meshroomHub/mrSDMUniPS node outputs; shared psCommon encoding of the Meshroom PS nodes",
+                       name_suffixes=("_normals.png", "_normals.exr", "_mask.png", "_albedo.png")),
     "rnb-neus2": Layout("rnb-neus2", "opengl", ("opengl", "diligent"),
-                        "RobinBruneau/RNb-NeuS2 README 'Data Convention', tests/synthetic_scene.py"),
+                        "RobinBruneau/RNb-NeuS2 README 'Data Convention', tests/synthetic_scene.py",
+                        shared_folders=("normal", "mask", "albedo"), name_suffixes=(".png",)),
 }
 
 
