@@ -107,7 +107,7 @@ def test_a_users_file_the_new_result_would_replace_is_refused(tmp_path: Path,
 
 
 def test_rnb_neus2_names_of_its_own_folders_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """An object named ``mask`` made --overwrite delete another object's ``mask/ball.png``."""
+    """An object named ``mask`` made --overwrite delete another object's ``mask/ball.png`` (now ``mask/000.png``)."""
     write_sphere_object(tmp_path / "data" / "ball")
     out = tmp_path / "out"
     assert run_cli(capsys, "predict", tmp_path / "data", "-o", out, *RANDOM, "--layout", "rnb-neus2")[0] == 0
@@ -117,12 +117,13 @@ def test_rnb_neus2_names_of_its_own_folders_are_refused(tmp_path: Path, capsys: 
         status, _, stderr = run_cli(capsys, "predict", tmp_path / f"data_{name}", "-o", out, *RANDOM,
                                     "--layout", "rnb-neus2", "--overwrite")
         assert status == 1 and "layout's own folders" in stderr, stderr
-    assert snapshot(out) == before and (out / "mask" / "ball.png").is_file()
+    assert snapshot(out) == before and (out / "mask" / "000.png").is_file()
 
 
 def test_rnb_neus2_run_stopped_half_way_resumes(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                 monkeypatch: pytest.MonkeyPatch) -> None:
-    """After Ctrl-C a partial ``normal/blob.png`` stayed and the rerun refused to go on without --overwrite."""
+    """After Ctrl-C a partial ``normal/blob.png`` (now ``normal/000.png``, named by view index) stayed and the rerun
+    refused to go on without --overwrite."""
     from geoprior.io import layouts
 
     blob = write_sphere_object(tmp_path / "data" / "blob")
@@ -138,9 +139,9 @@ def test_rnb_neus2_run_stopped_half_way_resumes(tmp_path: Path, capsys: pytest.C
     monkeypatch.setattr(layouts, "write_mask", real_write_mask)
     status, _, stderr = run_cli(capsys, "predict", blob, "-o", out, *RANDOM, "--layout", "rnb-neus2")
     assert status == 0, stderr
-    assert (out / "normal" / "blob.png").is_file() and (out / "mask" / "blob.png").is_file()
+    assert (out / "normal" / "000.png").is_file() and (out / "mask" / "000.png").is_file()
     # stopped while the shared files are moved into place: result.json already claims them, so the rerun redoes it
-    (out / "normal" / "blob.png").unlink()
+    (out / "normal" / "000.png").unlink()
     real_replace, moved = os.replace, []
 
     def stop_at_the_normals(src, dst):
@@ -155,13 +156,13 @@ def test_rnb_neus2_run_stopped_half_way_resumes(tmp_path: Path, capsys: pytest.C
     assert moved and (out / "blob" / PENDING).is_dir()
     status, stdout, stderr = run_cli(capsys, "predict", blob, "-o", out, *RANDOM, "--layout", "rnb-neus2")
     assert status == 0 and "kept" not in stdout, stderr  # files still pending: redone, not kept
-    assert not (out / "blob" / PENDING).exists() and (out / "normal" / "blob.png").is_file()
+    assert not (out / "blob" / PENDING).exists() and (out / "normal" / "000.png").is_file()
     # a file of the shared folder that no result records is not ours to replace
-    (out / "normal" / "blob.png").unlink()
-    (out / "normal" / "blob.png").write_bytes(b"someone else's")
+    (out / "normal" / "000.png").unlink()
+    (out / "normal" / "000.png").write_bytes(b"someone else's")
     (out / "blob" / "result.json").unlink()
     status, _, stderr = run_cli(capsys, "predict", blob, "-o", out, *RANDOM, "--layout", "rnb-neus2", "--overwrite")
-    assert status == 1 and (out / "normal" / "blob.png").read_bytes() == b"someone else's"
+    assert status == 1 and (out / "normal" / "000.png").read_bytes() == b"someone else's"
 
 
 def test_a_long_object_name_gets_short_temporary_names(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -133,4 +133,4 @@ def test_predict_layouts_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     status, _, stderr = run_cli(capsys, "predict", obj, "-o", refused, "--random-weights", *FAST,
                                 "--layout", "rnb-neus2", "--frame", "opencv")
     assert status == 1 and "not 'opencv'" in stderr and not refused.exists()
-    assert set(LAYOUTS) == {"ours", "meshroom", "rnb-neus2"}
+    assert set(LAYOUTS) == {"ours", "meshroom", "rnb-neus2", "bini"}

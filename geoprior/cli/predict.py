@@ -22,7 +22,7 @@ import numpy as np
 from geoprior.distributed import gather_all, shard, teardown
 from geoprior.errors import UsageError
 from geoprior.eval.runner import find_objects, run_object
-from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
+from geoprior.io.atomic import atomic_write, atomic_write_text, commit_folder, staging_folder
 from geoprior.io.identity import finished_record, object_identity
 from geoprior.io.images import write_error_map, write_tiled_preview
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
@@ -105,16 +105,30 @@ def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
     if not getattr(args, "surface", False):
         return None
     settings = {key: getattr(args, key) for key in ("surface_method", "scheme", "k", "max_iter", "tol", "obj")}
-    matrix = getattr(args, "intrinsics_matrix", None)
-    settings["camera"] = ({"intrinsics": matrix} if matrix is not None else {"focal": args.focal}
-                          if args.focal is not None else "orthographic")
+    settings["camera"] = _camera_setting(args)
     return settings
+
+
+def _camera_setting(args: argparse.Namespace) -> dict[str, Any] | str:
+    """The camera of --intrinsics (by its matrix) / --focal, as a result records it."""
+    matrix = getattr(args, "intrinsics_matrix", None)
+    return ({"intrinsics": matrix} if matrix is not None else {"focal": args.focal}
+            if args.focal is not None else "orthographic")
 
 
 def _check_surface_options(args: argparse.Namespace) -> None:
     """``predict --surface``: check every surface option, the intrinsics file and scipy before any object runs
     (and keep the intrinsics matrix for the settings)."""
     args.intrinsics_matrix = None
+    if args.focal is not None and not (np.isfinite(args.focal) and args.focal > 0):
+        raise UsageError(f"--focal must be a positive number of pixels, got {args.focal}")
+    if args.intrinsics:  # read once: the surfaces and the bini layout's K.txt use it
+        from geoprior.surface.projection import read_intrinsics
+
+        try:
+            args.intrinsics_matrix = read_intrinsics(args.intrinsics).matrix.tolist()
+        except (OSError, ValueError) as err:
+            raise UsageError(f"--intrinsics {args.intrinsics}: {err}") from None
     if not args.surface:
         return
     if args.max_iter < 1:
@@ -123,15 +137,6 @@ def _check_surface_options(args: argparse.Namespace) -> None:
         raise UsageError(f"--tol must be a positive number, got {args.tol}")
     if not (args.k > 0 and np.isfinite(args.k)):
         raise UsageError(f"--k must be a positive number, got {args.k}")
-    if args.focal is not None and not (np.isfinite(args.focal) and args.focal > 0):
-        raise UsageError(f"--focal must be a positive number of pixels, got {args.focal}")
-    if args.intrinsics:
-        from geoprior.surface.projection import read_intrinsics
-
-        try:
-            args.intrinsics_matrix = read_intrinsics(args.intrinsics).matrix.tolist()
-        except (OSError, ValueError) as err:
-            raise UsageError(f"--intrinsics {args.intrinsics}: {err}") from None
 
 
 def _check_unique_names(objects: Sequence[Path]) -> None:
@@ -146,14 +151,20 @@ def _check_unique_names(objects: Sequence[Path]) -> None:
 
 
 def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: Predictor,
-                  source: dict[str, Any]) -> tuple[dict[str, Any], bool]:
-    """Predict one object and write OUT/<object>/ atomically -> (the result.json content, reused).
+                  source: dict[str, Any], view: str) -> tuple[dict[str, Any], bool]:
+    """Predict one object and write OUT/<object>/ atomically -> (the result.json content, reused). ``view``: the
+    name of its files in a shared layout (rnb-neus2: its zero-padded index in view order).
 
     Without ``--overwrite`` a complete earlier result of the same settings is reused (``reused`` True) and
     an incomplete one of ours is redone, so a killed job picks up where it stopped."""
     name = _object_name(folder)
     dest = out / name
-    settings = object_identity(_predict_settings(args, predictor, source), folder)
+    settings = _predict_settings(args, predictor, source)
+    if args.layout == "rnb-neus2":
+        settings["view"] = view  # its files' names: another view order is another result
+    if args.layout == "bini":
+        settings["camera"] = _camera_setting(args)  # K.txt
+    settings = object_identity(settings, folder)
     owned = owned_outputs(dest)  # what an earlier result here wrote; raises for a folder that is not ours
     if owned is not None and not args.overwrite:
         done = finished_record(dest, settings)
@@ -169,8 +180,9 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         # a shared layout's files (rnb-neus2: OUT/normal/<object>.png) wait in tmp/.pending until result.json,
         # which records them, is in place: then they are moved out, so a stopped run is still recognised as ours
         written = [f"../{Path(p).relative_to(tmp / PENDING).as_posix()}" if Path(p).is_absolute() else p
-                   for p in write_layout(tmp, name, result.normals, result.mask, layout=args.layout,
-                                         frame=args.frame, formats=args.format, albedo=albedo, root=tmp / PENDING)]
+                   for p in write_layout(tmp, view, result.normals, result.mask, layout=args.layout,
+                                         frame=args.frame, formats=args.format, albedo=albedo, root=tmp / PENDING,
+                                         intrinsics=_layout_intrinsics(args, result.normals.shape[:2]))]
         if result.error is not None:
             written.append(write_error_map(tmp / "error.png", result.error, 90.0, mask=result.eval_mask).name)
             written.append(write_error_map(tmp / "error30.png", result.error, 30.0, mask=result.eval_mask).name)
@@ -211,6 +223,70 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         commit_folder(tmp, dest, overwrite=owned is not None)
     publish_pending(dest)
     return record, False
+
+
+def _layout_intrinsics(args: argparse.Namespace, shape: tuple[int, int]) -> np.ndarray | None:
+    """The pixel intrinsics the bini layout writes as K.txt (None: orthographic, or another layout)."""
+    if args.layout != "bini" or (args.intrinsics_matrix is None and args.focal is None):
+        return None
+    return camera_from_args(args, shape).matrix
+
+
+def view_names(objects: Sequence[Path], layout: str) -> list[str]:
+    """The name of each object's files in ``layout``: its own name, or for rnb-neus2 its index in view order,
+    zero-padded to one width (at least 3 digits), which RNb-NeuS2's loader builds as ``{:0{n}d}.png``."""
+    if layout != "rnb-neus2":
+        return [_object_name(folder) for folder in objects]
+    digits = max(3, len(str(len(objects) - 1)))
+    return [f"{index:0{digits}d}" for index in range(len(objects))]
+
+
+def _view_order(objects: list[Path], views_file: str | None) -> list[Path]:
+    """The objects in the order of ``--views`` (one object folder name per line; # comments), else as found."""
+    if views_file is None:
+        return objects
+    try:
+        lines = Path(views_file).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise UsageError(f"--views {views_file}: cannot be read ({err})") from None
+    names = [line.split("#", 1)[0].strip() for line in lines]
+    names = [n for n in names if n]
+    by_name = {_object_name(folder): folder for folder in objects}
+    unknown = [n for n in names if n.removesuffix(".data") not in by_name]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    missing = sorted(set(by_name) - {n.removesuffix(".data") for n in names})
+    if unknown or repeated or missing:
+        parts = [f"{label}: {', '.join(items[:6])}" for label, items in
+                 (("not an object here", unknown), ("listed twice", repeated), ("objects not listed", missing))
+                 if items]
+        raise UsageError(f"--views {views_file}: {'; '.join(parts)}")
+    return [by_name[n.removesuffix(".data")] for n in names]
+
+
+def _check_cameras(cameras: str | None, out: Path, layout: str, count: int) -> bytes | None:
+    """``--cameras cameras.npz`` (rnb-neus2): its bytes, once checked to hold world_mat_i / scale_mat_i for each of
+    the ``count`` views; an OUT/cameras.npz with other contents is never replaced."""
+    if cameras is None:
+        return None
+    if layout != "rnb-neus2":
+        raise UsageError("--cameras is passed through to the rnb-neus2 layout only (--layout rnb-neus2)")
+    try:
+        data = Path(cameras).read_bytes()
+        with np.load(cameras) as npz:
+            keys = set(npz.files)
+    except (OSError, ValueError) as err:
+        raise UsageError(f"--cameras {cameras}: not a readable .npz file ({err})") from None
+    needed = {f"{kind}_mat_{i}" for kind in ("world", "scale") for i in range(count)}
+    extra = {k for k in keys if k.startswith("world_mat_") and k not in needed}
+    if needed - keys or extra:
+        shown = sorted(needed - keys)[:4] or sorted(extra)[:4]
+        raise UsageError(f"--cameras {cameras}: RNb-NeuS2 reads one world_mat_i / scale_mat_i per view and there are "
+                         f"{count} views; {'missing' if needed - keys else 'more cameras than views'}: "
+                         f"{', '.join(shown)}")
+    target = out / "cameras.npz"
+    if target.exists() and target.read_bytes() != data:
+        raise UsageError(f"{target}: exists with other cameras; it is not replaced (remove it yourself)")
+    return data
 
 
 def _shading_record(mode: str | None, stage: Any) -> dict[str, Any]:
@@ -261,9 +337,12 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     objects = find_objects(args.input)
     refuse_overlap(args.output, [args.input, *objects])
     _check_unique_names(objects)
+    objects = _view_order(objects, args.views)
     layout = LAYOUTS[args.layout]
     check_object_names([_object_name(f) for f in objects], layout.shared_folders, layout.name_suffixes)
+    views = view_names(objects, args.layout)
     _check_surface_options(args)
+    cameras = _check_cameras(args.cameras, Path(args.output), args.layout, len(objects))
     out = prepare_output(Path(args.output))
     proc = start_processes(args)
     try:
@@ -272,7 +351,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         results: list[tuple[int, tuple[dict[str, Any] | None, bool, str | None]]] = []
         for index, folder in progress(mine, len(mine), "predict", proc):
             try:
-                record, reused = _write_object(folder, out, args, predictor, source)
+                record, reused = _write_object(folder, out, args, predictor, source, views[index])
             except Exception as err:  # noqa: BLE001 -- one object's failure must not stop the others
                 _logger.debug("%s failed", folder, exc_info=True)
                 where = "" if str(folder) in str(err) else f"{folder}: "
@@ -291,6 +370,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     finally:
         teardown(proc)
     failures = [(objects[i].name, reason) for i, (_, _, reason) in enumerate(gathered) if reason is not None]
+    if proc.is_main and cameras is not None and not (out / "cameras.npz").exists():
+        atomic_write(out / "cameras.npz", lambda tmp: tmp.write_bytes(cameras))  # RNb-NeuS2's cameras, as given
     if proc.is_main:
         reused = sum(entry[1] for entry in gathered)
         if reused:
@@ -325,7 +406,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "x right, y up, z toward the camera; opencv: x right, y down, z forward)")
     p.add_argument("--layout", choices=tuple(LAYOUTS), default="ours",
                    help="file names and encodings: ours (default), meshroom (<object>_normals.png 16-bit, ...), "
-                        "rnb-neus2 (OUTPUT/normal|mask|albedo/<object>.png); see README 'Outputs'")
+                        "rnb-neus2 (OUTPUT/normal|mask|albedo/000.png, ... in view order), bini (normal_map.png, "
+                        "mask.png, K.txt for BiNI's script); see README 'Outputs'")
+    p.add_argument("--views", metavar="FILE", default=None,
+                   help="the objects' order, one object folder name per line (rnb-neus2: the camera order its "
+                        "cameras.npz follows; default: sorted by name)")
+    p.add_argument("--cameras", metavar="NPZ", default=None,
+                   help="rnb-neus2: RNb-NeuS2's cameras.npz (world_mat_i, scale_mat_i per view), copied to "
+                        "OUTPUT/cameras.npz")
     p.add_argument("--surface", action="store_true",
                    help="also integrate each normal map: depth.npy/.exr/.png, mesh.ply, preview.png, surface.json")
     add_surface_options(p, method_flag="--surface-method")

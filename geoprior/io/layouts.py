@@ -11,9 +11,17 @@
 - ``rnb-neus2``: RNb-NeuS2's data folder (README "Data Convention" and ``tests/synthetic_scene.py`` of
   github.com/RobinBruneau/RNb-NeuS2): ``normal/<view>.png`` (16-bit ``round((n + 1) / 2 * 65535)``, RGB = x, y, z,
   0 outside the mask), ``mask/<view>.png`` (8-bit 0 / 255), optional ``albedo/<view>.png`` (16-bit), camera frame
-  with OpenGL axes (the only frame it reads). One predicted object is one view, named by its folder; the three
-  folders sit in the output root, beside the per-object folders, and ``cameras.npz`` is the user's to add.
-  RNb-NeuS2 pairs the n-th file of each folder with camera n, so view names must sort in camera order.
+  with OpenGL axes (the only frame it reads). One predicted object is one view; the three folders sit in the
+  output root, beside the per-object folders. RNb-NeuS2's loader (``rnb_neus2/dataloaders/rnb_loader.py``) takes
+  the digit count from the first file name of ``normal/`` and opens ``"{:0{n}d}.png".format(i, n=n)`` for camera
+  i = 0 ... of ``cameras.npz``, so ``geoprior predict`` names view i by its index in view order (``000.png``, ...;
+  :func:`geoprior.cli.predict.view_names`) and copies the user's ``cameras.npz`` beside them (``--cameras``).
+- ``bini``: what the bilateral normal integration script of Cao et al. reads from one folder
+  (``bilateral_normal_integration_numpy.py`` / ``_cpu.py`` of github.com/xucao-42/bilateral_normal_integration, the
+  ``__main__`` block): ``normal_map.png`` (16-bit ``round((n + 1) / 2 * 65535)``, RGB = x, y, z, read back as
+  ``/ 65535 * 2 - 1``), ``mask.png`` (8-bit 0 / 255, read as non-zero), ``K.txt`` (the 3 x 3 pixel intrinsics,
+  ``np.loadtxt``) when the camera is known (the script runs perspective exactly when it is there); normals in its
+  input frame, OpenGL axes (red = right, green = up, blue = toward the viewer), ``albedo.png`` beside them.
 """
 
 from __future__ import annotations
@@ -25,9 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from geoprior.frames import FRAMES, Frame
+from geoprior.io.atomic import atomic_write_text
 from geoprior.io.images import write_albedo, write_mask, write_normal_exr, write_normal_npy, write_normal_png
 
-__all__ = ["LAYOUTS", "Layout", "layout_frame", "write_layout"]
+__all__ = ["LAYOUTS", "Layout", "layout_frame", "write_intrinsics_matrix", "write_layout"]
 
 
 @dataclass(frozen=True)
@@ -51,7 +60,9 @@ LAYOUTS: dict[str, Layout] = {
                        name_suffixes=("_normals.png", "_normals.exr", "_mask.png", "_albedo.png")),
     "rnb-neus2": Layout("rnb-neus2", "opengl", ("opengl", "diligent"),
                         "RobinBruneau/RNb-NeuS2 README 'Data Convention', tests/synthetic_scene.py",
-                        shared_folders=("normal", "mask", "albedo"), name_suffixes=(".png",)),
+                        shared_folders=("normal", "mask", "albedo", "cameras.npz")),
+    "bini": Layout("bini", "opengl", ("opengl", "diligent"),
+                   "xucao-42/bilateral_normal_integration, __main__ of bilateral_normal_integration_numpy.py"),
 }
 
 
@@ -71,6 +82,13 @@ def layout_frame(layout: str, frame: str | None = None) -> str:
     return frame
 
 
+def write_intrinsics_matrix(path: str | Path, matrix: np.ndarray, *, overwrite: bool = False) -> Path:
+    """A 3 x 3 pixel intrinsics matrix as text, three rows of three numbers (``np.loadtxt`` reads it)."""
+    matrix = np.asarray(matrix, dtype=np.float64).reshape(3, 3)
+    text = "\n".join(" ".join(f"{v:.17g}" for v in row) for row in matrix) + "\n"
+    return atomic_write_text(path, text, overwrite=overwrite)
+
+
 def write_layout(
     folder: str | Path,
     view: str,
@@ -83,6 +101,7 @@ def write_layout(
     albedo: np.ndarray | None = None,
     root: str | Path | None = None,
     overwrite: bool = False,
+    intrinsics: np.ndarray | None = None,
 ) -> list[str]:
     """Write one object's normals [H, W, 3] (geoprior's frame), mask [H, W] bool and optional linear albedo
     [H, W, 3] in ``layout`` (module docstring) -> the written paths, relative to ``folder``.
@@ -90,7 +109,7 @@ def write_layout(
     folder: the object's output folder (may be a staging folder). view: the object's name. formats: extra
     normal formats of ``ours`` / ``meshroom`` ("png16", "exr", "npy"). root: where ``rnb-neus2``'s normal/, mask/
     and albedo/ go (default: ``folder``'s parent); its files are listed as ``../normal/<view>.png`` etc. when root
-    is that parent.
+    is that parent. intrinsics: the camera's 3 x 3 pixel matrix, written as ``K.txt`` by ``bini``.
     """
     folder = Path(folder)
     used = layout_frame(layout, frame)
@@ -108,6 +127,13 @@ def write_layout(
             written.append(write_albedo(folder / "albedo.png", albedo, mask))
             if "exr" in formats:
                 written.append(write_albedo(folder / "albedo.exr", albedo, mask))
+    elif layout == "bini":
+        written.append(write_normal_png(folder / "normal_map.png", normals, 16, mask=mask, frame=used))
+        written.append(write_mask(folder / "mask.png", mask))
+        if intrinsics is not None:
+            written.append(write_intrinsics_matrix(folder / "K.txt", intrinsics))
+        if albedo is not None:
+            written.append(write_albedo(folder / "albedo.png", albedo, mask))
     elif layout == "meshroom":
         written.append(write_normal_png(folder / f"{view}_normals.png", normals, 16, mask=mask, frame=used))
         if "exr" in formats:

@@ -16,6 +16,7 @@ import numpy as np
 
 from geoprior.io.atomic import atomic_write
 from geoprior.io.images import cv2_writer, write_exr
+from geoprior.io.layouts import write_intrinsics_matrix
 from geoprior.surface.mesh import Mesh
 
 __all__ = ["depth_png_levels", "render_preview", "write_depth", "write_depth_exr", "write_depth_npy",
@@ -84,8 +85,7 @@ def _frame_words(frame: str) -> str:
 
 def write_intrinsics(path: PathLike, camera, *, overwrite: bool = False) -> Path:
     """The pinhole matrix K [3, 3] of a perspective camera as text (three rows; :func:`read_intrinsics` reads it)."""
-    text = "\n".join(" ".join(f"{v:.17g}" for v in row) for row in camera.matrix) + "\n"
-    return atomic_write(path, lambda tmp: tmp.write_text(text), overwrite=overwrite)
+    return write_intrinsics_matrix(path, camera.matrix, overwrite=overwrite)
 
 
 def _ply_bytes(mesh: Mesh) -> bytes:
