@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import random
 import socket
 from collections.abc import Iterator
@@ -67,6 +68,38 @@ def write_sphere_object(folder: Path, *, bits: int = 8, num_images: int = 6, siz
     if lights:
         np.savetxt(folder / "light_directions.txt", dirs)
     return folder
+
+
+def write_listed_object(folder: Path, names: list[str], *, size: tuple[int, int] = (24, 24)) -> Path:
+    """A DiLiGenT-style object: :func:`write_sphere_object`'s images moved to ``names`` (paths relative to
+    ``folder``, sub-folders allowed), listed in that order in ``filenames.txt``, with its ``mask.png``."""
+    write_sphere_object(folder, num_images=len(names), size=size, gt=False, lights=False)
+    for k, name in enumerate(names):
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / f"L{k + 1:02d}.png").rename(folder / name)
+    (folder / "filenames.txt").write_text("".join(f"{name}\n" for name in names))
+    return folder
+
+
+def replace_keeping_size_and_times(path: Path, seed: int) -> None:
+    """Overwrite the PNG ``path`` with other pixels of its shape and byte count, then give it back its access and
+    modification times, as ``cp -p`` / ``rsync -t`` of a same-sized photo would leave it (PNG level 0: stored
+    blocks, so the byte count depends only on the shape)."""
+    info = path.stat()
+    shape = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).shape
+    pixels = np.random.default_rng(seed).integers(1, 255, shape, dtype=np.uint8)
+    ok, encoded = cv2.imencode(".png", pixels, [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    assert ok
+    path.write_bytes(encoded.tobytes())
+    if path.stat().st_size != info.st_size:
+        raise AssertionError(f"{path}: other byte count; pass it through same_size_png before the first run")
+    os.utime(path, ns=(info.st_atime_ns, info.st_mtime_ns))
+
+
+def same_size_png(path: Path) -> None:
+    """Rewrite the PNG ``path`` with the same pixels at PNG level 0 (its byte count then depends on its shape)."""
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, 0])
 
 
 def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:

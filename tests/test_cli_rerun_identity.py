@@ -8,7 +8,6 @@ surface that fails without taking the normals with it.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -91,8 +90,7 @@ def test_predict_rerun_on_another_input_of_the_same_name_is_refused(tmp_path: Pa
     assert status == 1 and "kept" not in stdout and "input:" in stderr
     assert _snapshot(out) == before
     # the same folder with a file changed in place (same names, new content) is another input too
-    write_sphere_object(first, num_images=4, size=(24, 24), gt=False)
-    os.utime(first / "L01.png", ns=(10**9, 10**9))
+    (first / "L01.png").write_bytes((first / "L02.png").read_bytes())
     status, _, stderr = run_cli(capsys, "predict", first, "-o", out, *RANDOM)
     assert status == 1 and "input:" in stderr
 

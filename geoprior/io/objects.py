@@ -1,25 +1,30 @@
 """Readers for photometric-stereo objects on disk (see shared spec ``datasets.md``).
 
 Every reader returns a :class:`PSObject` and only reads: nothing is modified, moved or deleted. All images of an
-object must share their size and bit depth; a mismatch raises ``ValueError`` naming the offending file.
+object must share their size and bit depth; a mismatch raises ``ValueError`` naming the offending file. A file a
+reader takes (mask, GT, lights, ``filenames.txt``) whose name is there but which is not a readable file (a folder,
+a broken link) is an error naming it, never read as absent; ``filenames.txt`` entries must lie inside the object
+folder. :func:`input_fingerprint` hashes the contents of every file a reader takes.
 
 Frames: normals and light directions are x right, y up, z toward the camera (DiLiGenT convention).
 """
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import logging
+import os
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Literal
 
 import numpy as np
+import xxhash
 
+from geoprior.io.digest import HASH_NAME, file_digest
 from geoprior.io.images import (
     IMAGE_EXTENSIONS,
     PathLike,
@@ -135,6 +140,56 @@ def _require_dir(path: PathLike) -> Path:
     return path
 
 
+def _entry_kind(path: Path) -> str:
+    """What a directory entry that is not a regular file is, for an error message."""
+    if path.is_dir():
+        return "a folder"
+    if path.is_symlink() and not path.exists():
+        return f"a broken link (to {os.readlink(path)})"
+    return "not a regular file"
+
+
+def _companion(path: Path) -> bool:
+    """Whether a reader has ``path`` to read: True for a regular file (or a link to one), False when no entry of
+    that name exists. An entry of that name that is not a readable file (a folder, a broken link) raises
+    ValueError naming it: reading the object as if it were absent would silently drop a mask, GT or lights."""
+    if path.is_file():
+        return True
+    if not os.path.lexists(path):
+        return False
+    raise ValueError(f"{path}: is {_entry_kind(path)}, not a readable file; replace or remove it (the object "
+                     "would otherwise be read without it)")
+
+
+def _listed_files(folder: Path, list_file: Path) -> list[Path]:
+    """The images a DiLiGenT ``filenames.txt`` lists, as ``folder / entry`` in list order.
+
+    Each entry must name a file inside ``folder``: no absolute path, no ``..``, no link that leads out (checked
+    on the resolved path). Raises ValueError naming the list file, the line and the entry, FileNotFoundError
+    for a listed file that is missing."""
+    root = folder.resolve()
+    files = []
+    for number, line in enumerate(list_file.read_text().splitlines(), start=1):
+        entry = line.strip()
+        if not entry:
+            continue
+        where = f"{list_file}, line {number}: {entry!r}"
+        posix, windows = PurePosixPath(entry), PureWindowsPath(entry)
+        if posix.is_absolute() or windows.is_absolute() or windows.drive or ".." in posix.parts + windows.parts:
+            raise ValueError(f"{where} is not a path inside the object folder (an absolute path or '..'); list "
+                             "the images by their names relative to the folder")
+        file = folder / entry
+        resolved = file.resolve()
+        if not resolved.is_relative_to(root):
+            raise ValueError(f"{where} leads outside the object folder (to {resolved}, through a link); copy the "
+                             "image into the folder")
+        if not file.is_file():
+            what = "missing" if not os.path.lexists(file) else _entry_kind(file)
+            raise FileNotFoundError(f"{file}: listed in {list_file.name} (line {number}) but {what}")
+        files.append(file)
+    return files
+
+
 def _report_unused(folder: Path, used: Sequence[Path], is_slot: Callable[[Path], bool], rule: str) -> None:
     """Say what a reader left out of ``folder``, so nothing is skipped without a word.
 
@@ -151,9 +206,8 @@ def _report_unused(folder: Path, used: Sequence[Path], is_slot: Callable[[Path],
             continue
         image_like = entry.suffix.lower() in IMAGE_EXTENSIONS
         if image_like and is_slot(entry) and not entry.is_file():
-            kind = ("a folder" if entry.is_dir() else "a broken link" if entry.is_symlink() and not entry.exists()
-                    else "not a regular file")
-            raise ValueError(f"{entry}: named like one of the object's images but is {kind}; rename or remove it "
+            raise ValueError(f"{entry}: named like one of the object's images but is {_entry_kind(entry)}; rename "
+                             "or remove it "
                              "(without it the image set would silently lose this image)")
         if entry.is_dir():
             ignored.append(f"{name}/ (a folder)")
@@ -222,7 +276,7 @@ def _rendered_lights(path: Path, files: Sequence[Path]) -> tuple[np.ndarray, np.
 
 
 def _optional_mask(path: Path, size: tuple[int, int]) -> np.ndarray | None:
-    if not path.is_file():
+    if not _companion(path):
         return None
     mask = read_mask_with_source(path).mask
     if mask.shape != size:
@@ -244,7 +298,7 @@ def read_normal_gt(folder: PathLike, size: tuple[int, int]) -> tuple[np.ndarray 
     """The first of :data:`GT_NORMAL_FILES` present in ``folder`` -> (normals [H, W, 3] float32, file name), or
     (None, None) when there is none. ``size`` (H, W): the images' size, which the map must have."""
     for name, encoding in GT_NORMAL_FILES:
-        if (Path(folder) / name).is_file():
+        if _companion(Path(folder) / name):
             return _read_normal_file(Path(folder) / name, size, encoding), name
     return None, None
 
@@ -257,7 +311,7 @@ def object_mask(folder: PathLike, size: tuple[int, int],
     pixels of the GT normal map (| 1 - |n| | < 0.5), as the official loader derives it; otherwise None.
     """
     path = Path(folder) / "mask.png"
-    if path.is_file():
+    if _companion(path):
         mask, source = read_mask_with_source(path)
         if mask.shape != size:
             raise ValueError(f"{path}: mask size {mask.shape} differs from the images' {size}")
@@ -307,10 +361,10 @@ def read_ps_folder(path: PathLike, *, prefix: str = "L") -> PSObject:
     normal_gt, normal_file = read_normal_gt(folder, size)
     mask, mask_source = object_mask(folder, size, normal_gt)
     lights = {
-        key: _read_matrix(folder / name, len(files)) if (folder / name).is_file() else None
+        key: _read_matrix(folder / name, len(files)) if _companion(folder / name) else None
         for key, name in (("dirs", "light_directions.txt"), ("intensities", "light_intensities.txt"))
     }
-    if lights["dirs"] is None and (folder / "scene.json").is_file():
+    if lights["dirs"] is None and _companion(folder / "scene.json"):
         rendered = _rendered_lights(folder / "scene.json", files)
         if rendered is not None:
             lights = {"dirs": rendered[0], "intensities": lights["intensities"]
@@ -338,32 +392,29 @@ def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"
     """
     folder = _require_dir(path)
     list_file = folder / "filenames.txt"
-    if not list_file.is_file():
+    if not _companion(list_file):
         raise FileNotFoundError(f"{list_file}: missing (not a DiLiGenT object folder?)")
-    names = [line.strip() for line in list_file.read_text().splitlines() if line.strip()]
-    files = [folder / name for name in names]
-    for file in files:
-        if not file.is_file():
-            raise FileNotFoundError(f"{file}: listed in {list_file.name} but missing")
+    files = _listed_files(folder, list_file)
     images, bit_depth = _read_stack(files, folder)
     size = images.shape[1:3]
     dirs_file = folder / "light_directions.txt"
-    light_dirs = _read_matrix(dirs_file, len(files)) if dirs_file.is_file() else None
+    light_dirs = _read_matrix(dirs_file, len(files)) if _companion(dirs_file) else None
     intensities_file = folder / "light_intensities.txt"
-    intensities = _read_matrix(intensities_file, len(files)) if intensities_file.is_file() else None
+    intensities = _read_matrix(intensities_file, len(files)) if _companion(intensities_file) else None
 
     if normal_source not in ("auto", "mat", "png"):
         raise ValueError(f"normal_source must be 'auto', 'mat' or 'png', got {normal_source!r}")
     mat_file, png_file = folder / "Normal_gt.mat", folder / "Normal_gt.png"
     normal_gt, normal_file = None, None
-    if normal_source != "png" and mat_file.is_file():
+    has_mat, has_png = _companion(mat_file), _companion(png_file)
+    if normal_source != "png" and has_mat:
         normal_gt = _read_normal_mat(mat_file, size)
         normal_file = mat_file.name if normal_gt is not None else None
     if normal_gt is None and normal_source == "mat":
-        if mat_file.is_file():
+        if has_mat:
             raise ImportError(f"{mat_file}: reading it needs scipy (pip install scipy)")
         raise FileNotFoundError(f"{mat_file}: missing")
-    if normal_gt is None and png_file.is_file():
+    if normal_gt is None and has_png:
         normal_gt = _read_normal_file(png_file, size, "diligent")
         normal_file = png_file.name
     mask = _optional_mask(folder / "mask.png", size)
@@ -406,10 +457,10 @@ def read_luces(path: PathLike) -> PSObject:
         name=folder.name,
         images=images,
         mask=_optional_mask(folder / "mask.png", size),
-        normal_gt=_read_normal_file(normal_file, size, "unit") if normal_file.is_file() else None,
+        normal_gt=_read_normal_file(normal_file, size, "unit") if _companion(normal_file) else None,
         files=files,
         bit_depth=bit_depth,
-        meta={"led_params": _read_led_params(params_file)} if params_file.is_file() else {},
+        meta={"led_params": _read_led_params(params_file)} if _companion(params_file) else {},
     )
 
 
@@ -447,30 +498,34 @@ def describe_object(obj: PSObject, kind: str) -> str:
 
 
 def input_fingerprint(path: PathLike) -> dict[str, Any]:
-    """A cheap identity of an object folder: its resolved path and a digest of the name, size and modification
-    time of every file at its top level that a reader may take (images and known companions; hidden files and
-    unrelated suffixes are left out). Two folders with the same name but other files differ."""
+    """The identity of an object folder's input: its resolved path and a digest of the name, size and content
+    hash (:func:`~geoprior.io.digest.file_digest`) of every file a reader may take: those at its top level (images
+    and known companions; hidden files and unrelated suffixes are left out) and the images its ``filenames.txt``
+    lists in sub-folders. A file replaced by another, whatever its size and times, changes it; times alone do not.
+    Raises what the reader would for a ``filenames.txt`` entry outside the folder."""
     folder = Path(path).resolve()
-    digest = hashlib.sha256()
-    count = 0
+    taken: dict[str, Path] = {}
     for entry in sorted(folder.iterdir()):
         name = entry.name
         known = name.lower() in _RESERVED_NAMES | _COMPANION_NAMES or entry.suffix.lower() in IMAGE_EXTENSIONS
-        if name.startswith(".") or not known or not entry.is_file():
-            continue
-        info = entry.stat()
-        digest.update(f"{name}\0{info.st_size}\0{info.st_mtime_ns}\n".encode())
-        count += 1
-    return {"path": str(folder), "files": count, "digest": digest.hexdigest()[:16]}
+        if not name.startswith(".") and known and entry.is_file():
+            taken[name] = entry
+    if _companion(folder / "filenames.txt"):
+        taken.update((file.relative_to(folder).as_posix(), file) for file in _listed_files(folder,
+                                                                                           folder / "filenames.txt"))
+    digest = xxhash.xxh3_128()
+    for name in sorted(taken):
+        digest.update(f"{name}\0{taken[name].stat().st_size}\0{file_digest(taken[name])}\n".encode())
+    return {"path": str(folder), "files": len(taken), "digest": f"{HASH_NAME}:{digest.hexdigest()}"}
 
 
 def detect_format(path: PathLike) -> Literal["diligent", "luces", "ps_folder", "image_folder"]:
     """Guess an object folder's format from the files it holds (a DiLiGenT ``filenames.txt`` with or without
     the light files, LUCES ``led_params.txt``, official ``L*`` images or ``.data``, else a plain image folder)."""
     folder = _require_dir(path)
-    if (folder / "filenames.txt").is_file():
+    if _companion(folder / "filenames.txt"):
         return "diligent"
-    if (folder / "led_params.txt").is_file():
+    if _companion(folder / "led_params.txt"):
         return "luces"
     if folder.name.endswith(".data") or any(p.name.startswith("L") and _is_image(p) for p in folder.iterdir()):
         return "ps_folder"

@@ -14,6 +14,7 @@ import torch
 
 from ..errors import UsageError
 from ..hub import resolve_weights
+from ..io.digest import file_digest
 from ..presets import list_presets
 from .geounips import GeoUniPS
 from .sidecar import (
@@ -46,6 +47,10 @@ def load_model(checkpoint: str | Path | None, preset: str | None = None, *, rand
     ``checkpoint`` (or :func:`default_checkpoint`) is loaded strictly; ``preset`` None: the preset is inferred
     from the checkpoint's keys and shapes. Without a checkpoint, fresh random weights (seeded, without touching
     the global RNG) only if ``random_weights``; otherwise a :class:`UsageError` says what to pass.
+
+    The description is part of a result's identity: ``checkpoint`` (the path), ``checkpoint_digest`` (the
+    content hash of the weights file, read once here, so new weights at the same path are another model),
+    ``preset`` and ``random_weights``.
     """
     if preset is not None and preset not in list_presets():
         raise UsageError(f"unknown preset {preset!r}; known: {', '.join(list_presets())}")
@@ -55,7 +60,8 @@ def load_model(checkpoint: str | Path | None, preset: str | None = None, *, rand
     if path is not None:
         model = GeoUniPS.from_pretrained(path, config=preset or "auto")
         _logger.info("loaded %s as preset %s", path, model.preset)
-        return model, {"checkpoint": str(path), "preset": model.preset, "random_weights": False}
+        return model, {"checkpoint": str(path), "checkpoint_digest": file_digest(path), "preset": model.preset,
+                       "random_weights": False}
     if not random_weights:
         raise UsageError("no checkpoint: pass --checkpoint PATH (official ckpt.pytmodel or a .safetensors from "
                          "'geoprior convert'), or --random-weights --preset NAME for a smoke test")
@@ -64,5 +70,5 @@ def load_model(checkpoint: str | Path | None, preset: str | None = None, *, rand
         torch.manual_seed(seed)
         model = GeoUniPS.from_preset(name)
     _logger.info("random weights of preset %s (seed %d): the normals are meaningless", name, seed)
-    return model.eval(), {"checkpoint": None, "preset": name, "random_weights": True}
+    return model.eval(), {"checkpoint": None, "checkpoint_digest": None, "preset": name, "random_weights": True}
 
