@@ -161,6 +161,14 @@ def _companion(path: Path) -> bool:
                      "would otherwise be read without it)")
 
 
+def _read_text(path: Path) -> str:
+    """The text of a companion file; ValueError naming it when it is not text."""
+    try:
+        return path.read_text()
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a text file ({err.reason} at byte {err.start})") from None
+
+
 def _listed_files(folder: Path, list_file: Path) -> list[Path]:
     """The images a DiLiGenT ``filenames.txt`` lists, as ``folder / entry`` in list order.
 
@@ -169,7 +177,7 @@ def _listed_files(folder: Path, list_file: Path) -> list[Path]:
     for a listed file that is missing."""
     root = folder.resolve()
     files = []
-    for number, line in enumerate(list_file.read_text().splitlines(), start=1):
+    for number, line in enumerate(_read_text(list_file).splitlines(), start=1):
         entry = line.strip()
         if not entry:
             continue
@@ -242,7 +250,7 @@ def _read_stack(files: Sequence[Path], folder: Path) -> tuple[np.ndarray, int]:
 
 def _read_matrix(path: Path, num_rows: int) -> np.ndarray:
     """Whitespace/comma separated text -> float32 [num_rows, 3]."""
-    text = path.read_text().replace(",", " ")
+    text = _read_text(path).replace(",", " ")
     try:
         values = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
     except ValueError as err:
@@ -257,9 +265,14 @@ def _read_matrix(path: Path, num_rows: int) -> np.ndarray:
 def _rendered_lights(path: Path, files: Sequence[Path]) -> tuple[np.ndarray, np.ndarray] | None:
     """Calibrated (directions [K, 3], intensities [K, 3]) from a ``geoprior render`` ``scene.json`` when each of
     ``files`` was lit by one directional light (intensity times colour, per channel); None otherwise (point,
-    environment or mixed lighting has no single direction per image) and for a file that is not such a record."""
+    environment or mixed lighting has no single direction per image) and for JSON that is not such a record.
+    A file that is not JSON at all raises ValueError naming it."""
     try:
-        by_file = {image["file"]: image["lights"] for image in json.loads(path.read_text())["images"]}
+        record = json.loads(_read_text(path))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not JSON ({err})") from None
+    try:
+        by_file = {image["file"]: image["lights"] for image in record["images"]}
         lights = [by_file[f.name] for f in files]
         if not all(len(image) == 1 and image[0]["type"] == "directional" for image in lights):
             return None
@@ -433,7 +446,7 @@ def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"
 
 def _read_led_params(path: Path) -> dict[str, Any]:
     """LUCES ``led_params.txt``: header line, camera line, then one numeric line per LED (layout unverified)."""
-    lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
+    lines = [line.split() for line in _read_text(path).splitlines() if line.strip()]
     try:
         camera = [float(v) for v in lines[1]]
         leds = [[float(v) for v in line] for line in lines[2:]]
