@@ -72,15 +72,20 @@ def test_a_gt_or_light_file_that_is_not_a_file_is_an_error(layout: str, name: st
 @pytest.mark.parametrize(("name", "content", "message"), [
     ("mask.png", b"\x89PNG\r\n\x1a\n garbage", "corrupt mask"),
     ("light_directions.txt", b"\x89\xff\x00 garbage \xfe", "not a text file"),
-    ("scene.json", b'{"images": [', "not JSON"),
 ])
 def test_a_companion_that_is_garbage_is_an_error(name: str, content: bytes, message: str, tmp_path: Path) -> None:
     folder = _ps(tmp_path)
-    if name == "scene.json":
-        (folder / "light_directions.txt").unlink()  # scene.json is read only without light files
     (folder / name).write_bytes(content)
     with pytest.raises(ValueError, match=rf"{name}: .*{message}"):
         read_object(folder)
+
+
+def test_a_scene_json_that_is_not_json_is_named_in_a_warning(tmp_path: Path, caplog) -> None:
+    folder = _ps(tmp_path)
+    (folder / "light_directions.txt").unlink()  # scene.json is read only without light files
+    (folder / "scene.json").write_bytes(b'{"images": [')  # another tool's file: uncalibrated, but said so
+    assert read_object(folder).light_dirs is None
+    assert any("scene.json: not JSON" in r.getMessage() and r.levelname == "WARNING" for r in caplog.records)
 
 
 def test_predict_stops_on_a_mask_folder_instead_of_running_without_a_mask(tmp_path: Path, capsys) -> None:

@@ -265,12 +265,13 @@ def _read_matrix(path: Path, num_rows: int) -> np.ndarray:
 def _rendered_lights(path: Path, files: Sequence[Path]) -> tuple[np.ndarray, np.ndarray] | None:
     """Calibrated (directions [K, 3], intensities [K, 3]) from a ``geoprior render`` ``scene.json`` when each of
     ``files`` was lit by one directional light (intensity times colour, per channel); None otherwise (point,
-    environment or mixed lighting has no single direction per image) and for JSON that is not such a record.
-    A file that is not JSON at all raises ValueError naming it."""
+    environment or mixed lighting has no single direction per image) and for a file that is not such a record
+    (another tool's ``scene.json``; a warning says so when it is not JSON at all)."""
     try:
         record = json.loads(_read_text(path))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not JSON ({err})") from None
+    except (json.JSONDecodeError, ValueError) as err:
+        _logger.warning("%s: not JSON (%s); the object is read without its lights", path, err)
+        return None
     try:
         by_file = {image["file"]: image["lights"] for image in record["images"]}
         lights = [by_file[f.name] for f in files]
