@@ -22,7 +22,7 @@ from geoprior.io.images import read_image, read_mask, read_normals
 from geoprior.surface.integrate import METHODS, Surface, integrate
 from geoprior.surface.linear import ConvergenceError, import_scipy
 from geoprior.surface.outputs import SURFACE_FILES, publish_surface, write_surface_outputs
-from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
+from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, check_focal, read_intrinsics
 
 __all__ = ["add_surface_options", "camera_from_args", "integrate_with_progress", "register"]
 
@@ -50,9 +50,7 @@ def camera_from_args(args: argparse.Namespace, shape: tuple[int, int]) -> Camera
     if getattr(args, "intrinsics", None):
         return read_intrinsics(args.intrinsics)
     if getattr(args, "focal", None) is not None:
-        if not np.isfinite(args.focal) or args.focal <= 0:
-            raise ValueError(f"--focal must be a positive number of pixels, got {args.focal}")
-        return PerspectiveCamera.from_focal(args.focal, shape)
+        return PerspectiveCamera.from_focal(check_focal(args.focal), shape)
     return OrthographicCamera()
 
 
@@ -103,6 +101,11 @@ def _cmd_integrate(args: argparse.Namespace) -> int:
     except ImportError as err:
         message = str(err) if "scipy" in str(err) else "depth.exr needs the OpenEXR package: pip install OpenEXR"
         raise UsageError(message) from None
+    if args.focal is not None:
+        try:
+            check_focal(args.focal)  # before anything is read or written
+        except ValueError as err:
+            raise UsageError(str(err)) from None
     out = Path(args.output)
     inputs = [Path(p) for p in (args.normals, args.mask, args.colors, args.intrinsics) if p]
     perspective = bool(args.intrinsics) or args.focal is not None

@@ -3,11 +3,14 @@
 The library and the CLI share these, so ``GeoUniPS.from_pretrained(path)`` + ``Predictor(model)`` behave as
 ``geoprior predict --checkpoint path`` does. The sidecar is ``<checkpoint stem>.json`` next to the weights, e.g.
 ``{"preset": "micro", "inference": {"max_res": 64, "tile_size": 64}}`` (the shipped demo model was trained at 64²).
+It is checked on load (:func:`check_sidecar`): a wrong type, range or inference key is an error naming the file and
+the key, never a default or a truthy string taken for ``true``.
 """
 from __future__ import annotations
 
 import json
 import logging
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -19,29 +22,62 @@ from ..branches.aggregator import filter_vggt_1b
 from ..checkpoint import CheckpointError, read_state_dict, strip_prefix
 from ..config import InferenceDefaults
 
-__all__ = ["InferenceDefaults", "Problems", "closest_preset", "filter_geounips_official", "problem_summary",
-           "read_geounips_state_dict", "read_sidecar"]
+__all__ = ["INFERENCE_KEYS", "InferenceDefaults", "Problems", "check_sidecar", "closest_preset",
+           "filter_geounips_official", "problem_summary", "read_geounips_state_dict", "read_sidecar"]
 
 Problems = dict[str, tuple[list[str], list[str], list[str]]]
 
 _logger = logging.getLogger(__name__)
 
+#: The keys of a sidecar's ``"inference"`` entry and their type: positive integers, and one boolean.
+INFERENCE_KEYS: dict[str, type] = {"max_res": int, "tile_size": int, "pixel_samples": int, "scalable": bool}
+
+
+def check_sidecar(data: Any, source: str) -> dict[str, Any]:
+    """``data`` (a parsed sidecar) if it is a valid one, else ValueError naming ``source`` and the key.
+
+    A JSON object; ``"preset"`` a string (preferred among the presets the keys fit); ``"inference"`` an object
+    of :data:`INFERENCE_KEYS` only (``max_res``, ``tile_size``, ``pixel_samples``: integers >= 1; ``scalable``:
+    true or false). Other top-level keys are notes (``"what"``, ``"recipe"``, ...) and are kept as they are."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: the checkpoint sidecar must hold a JSON object, got {type(data).__name__}")
+    preset = data.get("preset")
+    if preset is not None and not isinstance(preset, str):
+        raise ValueError(f"{source}: \"preset\" must be a preset name (a string), got {preset!r}")
+    inference = data.get("inference")
+    if inference is None:
+        return data
+    if not isinstance(inference, dict):
+        raise ValueError(f"{source}: \"inference\" must be a JSON object of {', '.join(INFERENCE_KEYS)}, got "
+                         f"{inference!r}")
+    for key, value in inference.items():
+        kind = INFERENCE_KEYS.get(key)
+        where = f"{source}: \"inference\".\"{key}\""
+        if kind is None:
+            raise ValueError(f"{where} is not a setting (known: {', '.join(INFERENCE_KEYS)})")
+        if kind is bool and not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false, got {value!r}")
+        if kind is int and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"{where} must be a positive integer, got {value!r}")
+    return data
+
 
 def read_sidecar(checkpoint: str | Path | None) -> dict[str, Any]:
-    """The JSON sidecar ``<stem>.json`` of a checkpoint, or {} when there is none. A malformed one raises
-    ValueError naming the file."""
+    """The JSON sidecar ``<stem>.json`` of a checkpoint, or {} when there is none. A malformed or invalid one
+    (:func:`check_sidecar`) raises ValueError naming the file."""
     if checkpoint is None:
         return {}
     path = Path(checkpoint).with_suffix(".json")
     if not path.is_file():
+        if os.path.lexists(path):
+            raise ValueError(f"{path}: the checkpoint's sidecar is not a readable file (a folder or a broken link); "
+                             "replace or remove it")
         return {}
     try:
         data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, ValueError) as err:
         raise ValueError(f"{path}: unreadable checkpoint sidecar ({err})") from err
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: the checkpoint sidecar must hold a JSON object")
-    return data
+    return check_sidecar(data, str(path))
 
 
 def problem_summary(name: str, problem: tuple[list[str], list[str], list[str]]) -> str:

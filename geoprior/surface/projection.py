@@ -2,7 +2,8 @@
 
 Pixel (row i, column j) has its centre at image coordinates (u, v) = (j, i) (OpenCV convention: u right, v down,
 origin at the centre of the top-left pixel). Points and normals are in geoprior's camera frame (x right, y up,
-z toward the camera; see :mod:`geoprior.frames`).
+z toward the camera; see :mod:`geoprior.frames`). Intrinsics are bounded (:data:`FOCAL_RANGE_PX`,
+:func:`check_focal`), so that a focal of 1e40 is refused with a message, not met later as an overflow.
 """
 
 from __future__ import annotations
@@ -14,7 +15,27 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Camera", "OrthographicCamera", "PerspectiveCamera", "read_intrinsics"]
+__all__ = ["FOCAL_RANGE_PX", "Camera", "OrthographicCamera", "PerspectiveCamera", "check_focal", "read_intrinsics"]
+
+#: The focal lengths a perspective camera may have, in pixels: under 1 px no lens sees the image, and beyond
+#: 1e7 px the view is orthographic to float precision (leave the focal out for that); the principal point lies
+#: within the same bound of the origin.
+FOCAL_RANGE_PX = (1.0, 1e7)
+
+
+def check_focal(value: float, *, source: str = "--focal") -> float:
+    """``value`` as a float if it is a focal length in :data:`FOCAL_RANGE_PX`, else ValueError naming ``source``
+    (the option or file it came from). ``predict --focal``, ``integrate --focal`` and every intrinsics matrix
+    (:class:`PerspectiveCamera`) go through it."""
+    low, high = FOCAL_RANGE_PX
+    try:
+        focal = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{source}: a focal length must be a number of pixels, got {value!r}") from None
+    if not (np.isfinite(focal) and low <= focal <= high):
+        raise ValueError(f"{source}: a focal length must be between {low:g} and {high:g} pixels, got {value!r} "
+                         "(leave it out for an orthographic camera)")
+    return focal
 
 
 @dataclass(frozen=True)
@@ -44,6 +65,11 @@ class PerspectiveCamera:
             raise ValueError(f"camera intrinsics must be finite, got fx, fy, cx, cy = {values}")
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"focal lengths must be positive pixels, got fx={self.fx}, fy={self.fy}")
+        check_focal(self.fx, source="fx")
+        check_focal(self.fy, source="fy")
+        if max(abs(self.cx), abs(self.cy)) > FOCAL_RANGE_PX[1]:
+            raise ValueError(f"the principal point must lie within {FOCAL_RANGE_PX[1]:g} pixels of the image, got "
+                             f"cx={self.cx}, cy={self.cy}")
 
     @property
     def kind(self) -> str:
@@ -73,7 +99,10 @@ class PerspectiveCamera:
             raise ValueError(f"{source}: skewed intrinsics (K[0, 1] = {K[0, 1]}) are not supported")
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f"{source}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        try:
+            return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        except ValueError as err:
+            raise ValueError(f"{source}: {err}") from None
 
     @property
     def matrix(self) -> np.ndarray:

@@ -32,6 +32,7 @@ from geoprior.eval.metrics import gt_valid_mask
 from geoprior.eval.runner import evaluate_object, find_objects, k_label
 from geoprior.io.objects import PSObject, read_object
 from geoprior.models import GeoUniPS
+from geoprior.models.sidecar import read_sidecar
 from geoprior.predict import Predictor
 
 from .model_setup import load_init, load_model_state
@@ -81,7 +82,9 @@ def _load_shipped(path: Path) -> tuple[nn.Module, TrainConfig, str]:
     sidecar = path.with_suffix(".json")
     if not path.is_file() or not sidecar.is_file():
         raise FileNotFoundError(f"{path}: weights or their sidecar {sidecar.name} missing")
-    meta = json.loads(sidecar.read_text())
+    meta = read_sidecar(path)  # checked: types and ranges, the file named in an error
+    if "preset" not in meta:
+        raise ValueError(f"{sidecar}: names no \"preset\" (shipped weights name theirs)")
     model = GeoUniPS.from_pretrained(path, meta["preset"])
     inference = meta.get("inference", {})
     # The size the weights were trained at: their tile (a model trained on tiles runs on larger images in tiles
