@@ -5,6 +5,11 @@ The page needs no network and no script: every image is inlined as a ``data:`` U
 the normal map, the error maps with their colour bars, the albedo and the surface preview / depth where present.
 ``eval`` outputs (a ``--json`` summary or a ``--records`` folder of <object>.json): the table object x K and,
 when several K were run, the MAE-versus-K curve (inline SVG).
+
+What a page shows is what the results hold, and nothing else: a picture is embedded only if its result.json lists
+it and it resolves (links followed) inside the results folder; one that is listed but missing, unreadable or
+outside is a warning and a placeholder. A result.json that is not a JSON object listing its outputs is an error
+naming it, and every value from a file is escaped.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import logging
 import math
 from pathlib import Path
 from typing import Any
@@ -23,6 +29,8 @@ from geoprior.io.atomic import atomic_write_text
 
 __all__ = ["build_report", "write_report"]
 
+_logger = logging.getLogger(__name__)
+
 #: Error maps of ``predict`` and the range of their colour bars (degrees); see geoprior.io.images.write_error_map.
 ERROR_MAPS = {"error.png": 90.0, "error30.png": 30.0}
 
@@ -33,20 +41,48 @@ th{background:#eee}td:first-child,th:first-child{text-align:left}
 figure{display:inline-block;margin:6px;vertical-align:top;text-align:center}
 figure img{max-width:256px;max-height:256px;image-rendering:pixelated;border:1px solid #ccc;background:#000}
 figure img.bar{height:14px;width:256px;max-height:none}figcaption{font-size:13px}
-.bar-labels{display:flex;justify-content:space-between;font-size:12px;width:256px}"""
+.bar-labels{display:flex;justify-content:space-between;font-size:12px;width:256px}
+.missing{width:256px;height:96px;border:1px dashed #c33;color:#c33;display:flex;align-items:center;
+justify-content:center;font-size:13px;padding:4px;box-sizing:border-box;overflow-wrap:anywhere}"""
 
 
 def _data_uri(png: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
 
 
-def _file_uri(path: Path) -> str | None:
-    """A PNG file as a data URI (None if it is absent or not a PNG)."""
-    try:
-        data = path.read_bytes()
-    except OSError:
-        return None
-    return _data_uri(data) if data[:8] == b"\x89PNG\r\n\x1a\n" else None
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"IEND\xaeB`\x82"
+
+
+class _Picture:
+    """A picture a result lists: its data URI, or why it is not shown (then a placeholder stands in)."""
+
+    def __init__(self, uri: str | None, problem: str | None = None) -> None:
+        self.uri, self.problem = uri, problem
+
+
+def _picture(root: Path, folder: Path, name: str) -> _Picture:
+    """The PNG ``name`` of ``folder``'s result as a data URI, if it resolves inside ``root`` (links followed)
+    and decodes; otherwise a warning and the reason."""
+    path = folder / name
+    resolved = path.resolve()
+    if not resolved.is_relative_to(root.resolve()):
+        problem = f"not shown: {name} lies outside the results folder"
+    else:
+        try:
+            data = resolved.read_bytes()
+        except FileNotFoundError:
+            problem = f"missing: {name}"
+        except OSError as err:
+            problem = f"unreadable: {name} ({err.strerror or err})"
+        else:
+            whole = data[:8] == _PNG_SIGNATURE and data[-8:] == _PNG_END  # a cut file lacks its end chunk
+            decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if whole else None
+            if decoded is not None:
+                return _Picture(_data_uri(data))
+            problem = f"unreadable: {name} (not a whole PNG file)"
+    _logger.warning("%s: %s; the report shows a placeholder", path, problem)
+    return _Picture(None, problem)
 
 
 def colour_bar(colormap: int = cv2.COLORMAP_JET, width: int = 256, height: int = 14) -> bytes:
@@ -58,14 +94,17 @@ def colour_bar(colormap: int = cv2.COLORMAP_JET, width: int = 256, height: int =
     return encoded.tobytes()
 
 
-def _figure(uri: str, caption: str, extra: str = "") -> str:
-    return (f'<figure><img src="{uri}" alt="{html.escape(caption)}"><figcaption>{html.escape(caption)}'
+def _figure(picture: _Picture, caption: str, extra: str = "") -> str:
+    if picture.uri is None:  # a placeholder saying what is missing, and no colour bar for it
+        return (f'<figure><div class="missing">{html.escape(picture.problem or "missing")}</div><figcaption>'
+                f"{html.escape(caption)}</figcaption></figure>")
+    return (f'<figure><img src="{picture.uri}" alt="{html.escape(caption)}"><figcaption>{html.escape(caption)}'
             f"</figcaption>{extra}</figure>")
 
 
-def _error_figure(uri: str, name: str, vmax: float, bar: str) -> str:
+def _error_figure(picture: _Picture, name: str, vmax: float, bar: str) -> str:
     labels = f'<div class="bar-labels"><span>0&deg;</span><span>{vmax:g}&deg;</span></div>'
-    return _figure(uri, f"angular error ({name}, 0-{vmax:g} deg)",
+    return _figure(picture, f"angular error ({name}, 0-{vmax:g} deg)",
                    f'<img class="bar" src="{bar}" alt="colour bar 0-{vmax:g} deg">{labels}')
 
 
@@ -80,42 +119,58 @@ def _table(head: list[str], rows: list[list[Any]]) -> str:
     return "\n".join(lines) + "</table>"
 
 
-def _normal_file(folder: Path, record: dict) -> Path | None:
+def _normal_file(record: dict) -> str | None:
     """The normal-map PNG among the outputs of a result.json (any layout)."""
-    for name in record.get("outputs", []):
+    for name in record["outputs"]:
         if name.endswith(".png") and "normal" in name:
-            return folder / name
+            return name
     return None
 
 
-def _predict_section(folder: Path, record: dict, bar: str) -> str:
+def _read_result(path: Path) -> dict[str, Any]:
+    """A result.json: a JSON object whose ``outputs`` is a list of file names; ValueError naming it otherwise."""
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: not a readable result.json ({err})") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: not a geoprior result (a JSON object), but a JSON {type(record).__name__}")
+    outputs = record.get("outputs", [])
+    if not isinstance(outputs, list) or not all(isinstance(name, str) for name in outputs):
+        raise ValueError(f"{path}: \"outputs\" must be a list of file names, got {outputs!r:.80}")
+    return {**record, "outputs": outputs}
+
+
+def _predict_section(root: Path, folder: Path, record: dict, bar: str) -> str:
     name = str(record.get("object", folder.name))
+    listed = record["outputs"]
     figures = []
-    for caption, path in (("inputs", folder / "inputs.png"), ("normal map", _normal_file(folder, record))):
-        uri = _file_uri(path) if path is not None else None
-        if uri:
-            figures.append(_figure(uri, caption))
+    for caption, file_name in (("inputs", "inputs.png"), ("normal map", _normal_file(record))):
+        if file_name in listed:
+            figures.append(_figure(_picture(root, folder, file_name), caption))
     for file_name, vmax in ERROR_MAPS.items():
-        uri = _file_uri(folder / file_name)
-        if uri:
-            figures.append(_error_figure(uri, file_name, vmax, bar))
+        if file_name in listed:
+            figures.append(_error_figure(_picture(root, folder, file_name), file_name, vmax, bar))
     for caption, file_name in (("albedo", "albedo.png"), ("albedo", f"{name}_albedo.png"),
                                ("surface preview", "preview.png"), ("depth (16-bit, near = bright)", "depth.png")):
-        uri = _file_uri(folder / file_name) if file_name in record.get("outputs", []) else None
-        if uri:
-            figures.append(_figure(uri, caption))
+        if file_name in listed:
+            figures.append(_figure(_picture(root, folder, file_name), caption))
     return f'<div class="object"><h2>{html.escape(name)}</h2>\n' + "\n".join(figures) + "</div>"
 
 
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _predict_report(root: Path, folders: list[Path]) -> tuple[str, int]:
-    records = [(f, json.loads((f / "result.json").read_text())) for f in folders]
+    records = [(f, _read_result(f / "result.json")) for f in folders]
     head = ["object", "MAE (deg)", "images", "time (s)", "frame", "layout", "input"]
     rows = [[r.get("object", f.name), r.get("mae_deg"), r.get("num_images"), r.get("time_s"), r.get("frame"),
              r.get("layout"), r.get("input")] for f, r in records]
-    maes = [r["mae_deg"] for _, r in records if isinstance(r.get("mae_deg"), (int, float))]
+    maes = [r["mae_deg"] for _, r in records if _number(r.get("mae_deg"))]
     mean = f"<p>mean MAE over {len(maes)} object(s): {sum(maes) / len(maes):.2f} deg</p>" if maes else ""
     bar = _data_uri(colour_bar())
-    body = _table(head, rows) + mean + "\n".join(_predict_section(f, r, bar) for f, r in records)
+    body = _table(head, rows) + mean + "\n".join(_predict_section(root, f, r, bar) for f, r in records)
     return body, len(records)
 
 
@@ -131,13 +186,24 @@ def _eval_runs(root: Path) -> list[dict]:
     for path in files:
         try:
             data = json.loads(path.read_text())
-        except (OSError, ValueError):
+        except (OSError, ValueError) as err:
+            if root.is_file():
+                raise ValueError(f"{path}: not a readable eval output ({err})") from None
+            _logger.warning("%s: not readable JSON (%s); left out of the report", path, err)
             continue
+        found: list[Any] = []
         if isinstance(data, dict) and isinstance(data.get("objects"), dict):
-            runs += [run for obj in data["objects"].values() for run in obj.get("runs", [])]
+            found = [run for obj in data["objects"].values() if isinstance(obj, dict)
+                     for run in (obj.get("runs") if isinstance(obj.get("runs"), list) else [])]
         elif isinstance(data, dict) and isinstance(data.get("runs"), list):
-            runs += data["runs"]
-    return [r for r in runs if isinstance(r, dict) and "name" in r and "k" in r]
+            found = data["runs"]
+        good = [r for r in found if isinstance(r, dict) and "name" in r
+                and (r.get("k") is None and "k" in r or _number(r.get("k")))]
+        if len(good) < len(found):
+            _logger.warning("%s: %d run(s) without a name and a number K left out of the report", path,
+                            len(found) - len(good))
+        runs += good
+    return runs
 
 
 def _curve_svg(means: dict[str, float]) -> str:
@@ -165,7 +231,7 @@ def _eval_report(runs: list[dict]) -> tuple[str, int]:
     for run in runs:
         label = f"K={'all' if run['k'] is None else run['k']}"
         cell = by_object.setdefault(str(run["name"]), {}).setdefault(label, [])
-        if isinstance(run.get("mae"), (int, float)):
+        if _number(run.get("mae")):
             cell.append(float(run["mae"]))
     labels = sorted({label for row in by_object.values() for label in row}, key=_k_value)
     rows, means = [], {}
