@@ -32,10 +32,11 @@ def test_a_photo_replaced_with_size_and_times_kept_is_another_input(tmp_path: Pa
     same_size_png(folder / "L03.png")
     out = tmp_path / "out"
     assert run_cli(capsys, "predict", folder, "-o", out, *RANDOM)[0] == 0
-    os.utime(folder / "L01.png", ns=(10**9, 10**9))  # times alone: the same input, kept
-    assert "complete already, kept" in run_cli(capsys, "predict", folder, "-o", out, *RANDOM)[1]
     replace_keeping_size_and_times(folder / "L03.png", seed=3)
     _refused(capsys, folder, out, *RANDOM, key="input")
+    assert run_cli(capsys, "predict", folder, "-o", out, *RANDOM, "--overwrite")[0] == 0
+    os.utime(folder / "L01.png", ns=(10**9, 10**9))  # times alone: the same input, kept
+    assert "complete already, kept" in run_cli(capsys, "predict", folder, "-o", out, *RANDOM)[1]
 
 
 def test_an_image_of_a_listed_sub_folder_replaced_is_another_input(tmp_path: Path, capsys) -> None:
