@@ -2,7 +2,8 @@
 
 ``geoprior predict`` keeps OUT/<object>/result.json and ``geoprior eval --records`` DIR/<object>.json; a rerun
 keeps a complete one only if :func:`setting_differences` finds nothing between its recorded identity and the
-current one (:func:`object_identity`: the settings and :func:`~geoprior.io.objects.input_fingerprint`).
+current one (:func:`object_identity`: the settings and :func:`~geoprior.io.objects.input_fingerprint`). Files are
+known by their contents (:mod:`geoprior.io.digest`): the input's files and, in the settings, the checkpoint's.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ def setting_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[
 
 
 def object_identity(settings: dict[str, Any], folder: Path) -> dict[str, Any]:
-    """``settings`` plus the identity of the input folder (resolved path and a fingerprint of its files)."""
+    """``settings`` plus the identity of the input folder (resolved path and the content hashes of its files)."""
     return {**settings, "input": input_fingerprint(folder)}
 
 
