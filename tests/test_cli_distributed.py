@@ -237,4 +237,6 @@ def test_predict_rerun_keeps_complete_redoes_incomplete_and_refuses_foreign(
     assert status == 1 and "a: MAE" in stdout and "complete already, kept" in stdout
     assert (out / "b" / "inputs.png").is_file() and (out / "c" / "mine.txt").is_file()
     assert stderr.splitlines()[-1].startswith("geoprior predict: 1 of 3 object(s) failed: c.data (first: ")
-    assert "holds no readable result.json; pass --overwrite" in stderr
+    assert "holds no result of geoprior's" in stderr and "even with --overwrite" in stderr  # issue 32
+    assert run_cli(capsys, "predict", data, "-o", out, *options, "--overwrite")[0] == 1
+    assert sorted(p.name for p in (out / "c").iterdir()) == ["mine.txt"]

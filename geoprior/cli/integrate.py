@@ -23,7 +23,7 @@ from geoprior.io.ownership import overlap
 from geoprior.surface.integrate import METHODS, Surface, integrate
 from geoprior.surface.linear import ConvergenceError
 from geoprior.surface.outputs import SURFACE_FILES, publish_surface, write_surface_outputs
-from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, read_intrinsics
+from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, check_focal, read_intrinsics
 
 __all__ = ["add_surface_options", "camera_from_args", "integrate_with_progress", "register"]
 
@@ -51,9 +51,7 @@ def camera_from_args(args: argparse.Namespace, shape: tuple[int, int]) -> Camera
     if getattr(args, "intrinsics", None):
         return read_intrinsics(args.intrinsics)
     if getattr(args, "focal", None) is not None:
-        if not np.isfinite(args.focal) or args.focal <= 0:
-            raise ValueError(f"--focal must be a positive number of pixels, got {args.focal}")
-        return PerspectiveCamera.from_focal(args.focal, shape)
+        return PerspectiveCamera.from_focal(check_focal(args.focal), shape)
     return OrthographicCamera()
 
 
@@ -97,6 +95,11 @@ def _check_output(out: Path, inputs: list[Path], names: list[str], overwrite: bo
 
 
 def _cmd_integrate(args: argparse.Namespace) -> int:
+    if args.focal is not None:
+        try:
+            check_focal(args.focal)  # before anything is read or written
+        except ValueError as err:
+            raise UsageError(str(err)) from None
     out = Path(args.output)
     inputs = [Path(p) for p in (args.normals, args.mask, args.colors, args.intrinsics) if p]
     perspective = bool(args.intrinsics) or args.focal is not None

@@ -120,8 +120,13 @@ def _check_surface_options(args: argparse.Namespace) -> None:
     """``predict --surface``: check every surface option, the intrinsics file and scipy before any object runs
     (and keep the intrinsics matrix for the settings)."""
     args.intrinsics_matrix = None
-    if args.focal is not None and not (np.isfinite(args.focal) and args.focal > 0):
-        raise UsageError(f"--focal must be a positive number of pixels, got {args.focal}")
+    if args.focal is not None:
+        from geoprior.surface.projection import check_focal
+
+        try:
+            check_focal(args.focal)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
     if args.intrinsics:  # read once: the surfaces and the bini layout's K.txt use it
         from geoprior.surface.projection import read_intrinsics
 
@@ -200,7 +205,8 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "seed": args.seed,
             "max_images": args.max_images,
             "num_images": len(result.indices),
-            "images": [obj.files[i].name for i in result.indices] if obj.files else result.indices.tolist(),
+            "images": ([Path(os.path.relpath(obj.files[i], folder)).as_posix() for i in result.indices] if obj.files
+                       else result.indices.tolist()),
             "indices": result.indices.tolist(),
             "mask_source": obj.meta.get("mask_source"),
             "roi": list(prediction.roi) if prediction else None,
