@@ -229,3 +229,32 @@ def decode_exr(path: Path) -> tuple[np.ndarray, dict]:
         ch = exr.channels()
         return np.stack([np.asarray(ch[c].pixels) for c in "RGB"], axis=2), dict(exr.header())
 
+
+def rotation_about_y(degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def write_sfm(root: Path, *, version: list[str], intrinsic: dict, poses: int = 2, lights: int = 6) -> Path:
+    """An SfMData of ``poses`` poses x ``lights`` views (a sphere capture per pose), written as AliceVision does:
+    every value a string, the rotation column-major."""
+    import json
+
+    views, pose_entries = [], []
+    for p in range(poses):
+        folder = write_sphere_object(root / f"pose{p}", num_images=lights, gt=False, lights=False, mask=False)
+        pose_id = str(1000 + p)
+        for k, image in enumerate(sorted(folder.glob("L*.png"))):
+            view_id = pose_id if k == 2 else str(5000 + 100 * p + k)  # the pose's own view is not the first
+            views.append({"viewId": view_id, "poseId": pose_id, "intrinsicId": "77", "path": str(image),
+                          "width": "56", "height": "48", "metadata": {"Exif:Make": "test"}})
+        rotation = rotation_about_y(30.0 * (p + 1))
+        pose_entries.append({"poseId": pose_id, "pose": {"transform": {
+            "rotation": [str(float(v)) for v in rotation.flatten(order="F")], "center": ["0", "0", str(p)]},
+            "locked": "0"}})
+    data = {"version": version, "views": views, "intrinsics": [{"intrinsicId": "77", "width": "56", "height": "48",
+                                                                 "type": "pinhole", **intrinsic}],
+            "poses": pose_entries, "structure": [{"landmarkId": "1"}]}
+    path = root / "cameraInit.sfm"
+    path.write_text(json.dumps(data, indent=4))
+    return path

@@ -55,20 +55,27 @@ def test_layout_frames_and_refusals() -> None:
 
 @pytest.mark.parametrize("frame", ["opengl", "opencv"])
 def test_meshroom_layout_reads_as_the_meshroom_nodes_write(tmp_path: Path, frame: str) -> None:
+    """meshroom = meshroom-plugin: meshroomHub's PNG16 is trunc(65535 (n + 1) / 2), background 32767 (issue 36)."""
     pytest.importorskip("OpenEXR", reason="OpenEXR package not installed")
     ours, mask = sphere_in("diligent")
     expected, _ = sphere_in(frame)
-    names = write_layout(tmp_path, "pose7", ours, mask, layout="meshroom", frame=frame, formats=["exr"],
-                         albedo=ALBEDO)
-    assert names == ["pose7_normals.png", "pose7_normals.exr", "pose7_mask.png", "pose7_albedo.png"]
-    check_unit_png(png(tmp_path / "pose7_normals.png"), expected, mask, bits=16, background=32768)
-    exr, _ = decode_exr(tmp_path / "pose7_normals.exr")
+    for layout in ("meshroom", "meshroom-plugin"):
+        (tmp_path / layout).mkdir()
+        names = write_layout(tmp_path / layout, "pose7", ours, mask, layout=layout, frame=frame, formats=["exr"],
+                             albedo=ALBEDO)
+        assert names == ["pose7_normals.png", "pose7_normals.exr", "pose7_normals_w.exr", "pose7_mask.png",
+                         "pose7_albedo.png"]
+    folder = tmp_path / "meshroom"
+    raw = png(folder / "pose7_normals.png")
+    assert raw.dtype == np.uint16 and (raw[~mask] == 32767).all()
+    np.testing.assert_array_equal(raw[mask], np.trunc(65535 * (expected[mask] + 1) / 2).astype(np.uint16))
+    exr, _ = decode_exr(folder / "pose7_normals.exr")
     np.testing.assert_array_equal(exr, expected)  # float, background 0
-    check_mask_png(tmp_path / "pose7_mask.png", mask)
-    check_albedo_png(png(tmp_path / "pose7_albedo.png"), mask, 16)
+    check_mask_png(folder / "pose7_mask.png", mask)
+    check_albedo_png(png(folder / "pose7_albedo.png"), mask, 16)
     for name in ("pose7_normals.png", "pose7_normals.exr"):
-        read = read_normals(tmp_path / name, frame=frame if name.endswith("png") else None)
-        assert read.frame == frame and np.abs(read.normals[mask] - ours[mask]).max() <= 2 / 65535
+        read = read_normals(folder / name, frame=frame if name.endswith("png") else None)
+        assert read.frame == frame and np.abs(read.normals[mask] - ours[mask]).max() <= 3 / 65535  # truncated
 
 
 def test_rnb_neus2_layout_reads_as_rnb_neus2_does(tmp_path: Path) -> None:
@@ -124,7 +131,7 @@ def test_predict_layouts_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     png_read = read_normals(out / "ball" / "ball_normals.png")
     exr_read = read_normals(out / "ball" / "ball_normals.exr")
     assert png_read.frame == exr_read.frame == "opencv" and "result.json" in png_read.frame_source
-    assert np.abs(png_read.normals - exr_read.normals).max() <= 2 / 65535
+    assert np.abs(png_read.normals - exr_read.normals).max() <= 3 / 65535  # the plugin truncates
     status, stdout, _ = run_cli(capsys, "predict", obj, "-o", out, "--random-weights", *FAST, "--layout", "meshroom",
                                 "--frame", "opencv", "--format", "exr")
     assert status == 0 and "kept" in stdout
@@ -133,4 +140,4 @@ def test_predict_layouts_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     status, _, stderr = run_cli(capsys, "predict", obj, "-o", refused, "--random-weights", *FAST,
                                 "--layout", "rnb-neus2", "--frame", "opencv")
     assert status == 1 and "not 'opencv'" in stderr and not refused.exists()
-    assert set(LAYOUTS) == {"ours", "meshroom", "rnb-neus2", "bini"}
+    assert set(LAYOUTS) == {"ours", "meshroom", "meshroom-plugin", "alicevision", "rnb-neus2", "bini"}

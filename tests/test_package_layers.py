@@ -45,6 +45,9 @@ def _modules() -> dict[str, Path]:
     found = {}
     for package, base in PACKAGES.items():
         for path in sorted(base.rglob("*.py")):
+            if any(not (folder / "__init__.py").is_file() for folder in [path.parent, *path.parent.parents]
+                   if folder == base or base in folder.parents):
+                continue  # a data folder shipped with the package (geoprior/meshroom: Meshroom's node files)
             parts = [package, *path.relative_to(base).with_suffix("").parts]
             if parts[-1] == "__init__":
                 parts.pop()

@@ -26,17 +26,20 @@ from geoprior.io.atomic import atomic_write, atomic_write_text, commit_folder, s
 from geoprior.io.identity import finished_record, object_identity
 from geoprior.io.images import write_error_map, write_tiled_preview
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
-from geoprior.io.objects import PSObject, read_object
+from geoprior.io.meshroom import MESHROOM_WRITERS
+from geoprior.io.objects import PSObject, files_fingerprint, read_image_files, read_object
 from geoprior.io.ownership import (
     PENDING,
     RESULT_FILE,
     carry_foreign,
     check_object_names,
     check_shared_targets,
+    overlap,
     owned_outputs,
     publish_pending,
     refuse_overlap,
 )
+from geoprior.io.sfm import SfmPose, read_sfm, write_view_sfm
 from geoprior.predict import Predictor
 from geoprior.shading import MIN_IMAGES, THRESHOLDS
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
@@ -60,6 +63,9 @@ _logger = logging.getLogger("geoprior.cli")
 
 FORMATS = ("png16", "exr", "npy")
 
+#: Layouts that write a Meshroom node's files (and so take --sfm).
+MESHROOM_LAYOUTS = ("meshroom-plugin", "alicevision", "meshroom")
+
 
 _PREVIEW_SIDE = 256
 
@@ -82,9 +88,11 @@ def _preview_stack(obj: PSObject, indices: np.ndarray) -> np.ndarray:
     return np.stack([cv2.resize(im / peak, size, interpolation=cv2.INTER_AREA) for im in images])
 
 
-def _object_name(folder: Path) -> str:
+def _object_name(folder: Path | SfmPose) -> str:
     """Output folder name of an object: its folder name without the official ``.data`` suffix (the name of the
-    folder itself, however it is spelt: ``.``, ``obj/sub/..``, ``obj/``)."""
+    folder itself, however it is spelt: ``.``, ``obj/sub/..``, ``obj/``); an SfMData pose's id."""
+    if isinstance(folder, SfmPose):
+        return folder.pose_id
     name = Path(os.path.abspath(folder)).name
     return name.removesuffix(".data") or name
 
@@ -155,7 +163,7 @@ def _check_unique_names(objects: Sequence[Path]) -> None:
         raise UsageError(f"objects that would write the same output folder: {listed}; rename one of them")
 
 
-def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: Predictor,
+def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, predictor: Predictor,
                   source: dict[str, Any], view: str) -> tuple[dict[str, Any], bool]:
     """Predict one object and write OUT/<object>/ atomically -> (the result.json content, reused). ``view``: the
     name of its files in a shared layout (rnb-neus2: its zero-padded index in view order).
@@ -169,14 +177,19 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         settings["view"] = view  # its files' names: another view order is another result
     if args.layout == "bini":
         settings["camera"] = _camera_setting(args)  # K.txt
-    settings = object_identity(settings, folder)
+    pose = folder if isinstance(folder, SfmPose) else None
+    if pose is not None:  # the views of one SfMData pose; its files go flat into OUT, named by the pose id
+        settings = {**settings, "input": files_fingerprint(pose.images, f"{args.sfm}#pose {pose.pose_id}"),
+                    "world_rotation": None if pose.rotation is None else pose.rotation.tolist()}
+    else:
+        settings = object_identity(settings, folder)
     owned = owned_outputs(dest)  # what an earlier result here wrote; raises for a folder that is not ours
     if owned is not None and not args.overwrite:
         done = finished_record(dest, settings)
         if done is not None and not (dest / PENDING).exists():  # files still to move out: not complete
             return done, True
         # ours, with a file missing (a run stopped half-way): redo it
-    obj = read_object(folder)
+    obj = read_object(folder) if pose is None else read_image_files(pose.images, pose.pose_id)
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
                         protocol=args.protocol, shading=shading_mode_of(args))
     stage = result.refinement
@@ -186,8 +199,10 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         # which records them, is in place: then they are moved out, so a stopped run is still recognised as ours
         written = [f"../{Path(p).relative_to(tmp / PENDING).as_posix()}" if Path(p).is_absolute() else p
                    for p in write_layout(tmp, view, result.normals, result.mask, layout=args.layout,
-                                         frame=args.frame, formats=args.format, albedo=albedo, root=tmp / PENDING,
-                                         intrinsics=_layout_intrinsics(args, result.normals.shape[:2]))]
+                                         frame=args.frame, formats=args.format, albedo=albedo,
+                                         root=_shared_root(tmp / PENDING, args),
+                                         intrinsics=_layout_intrinsics(args, result.normals.shape[:2]),
+                                         rotation=None if pose is None else pose.rotation)]
         if result.error is not None:
             written.append(write_error_map(tmp / "error.png", result.error, 90.0, mask=result.eval_mask).name)
             written.append(write_error_map(tmp / "error30.png", result.error, 30.0, mask=result.eval_mask).name)
@@ -205,8 +220,8 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "seed": args.seed,
             "max_images": args.max_images,
             "num_images": len(result.indices),
-            "images": ([Path(os.path.relpath(obj.files[i], folder)).as_posix() for i in result.indices] if obj.files
-                       else result.indices.tolist()),
+            "images": ([Path(os.path.relpath(obj.files[i], folder)).as_posix() if pose is None else str(obj.files[i])
+                        for i in result.indices] if obj.files else result.indices.tolist()),
             "indices": result.indices.tolist(),
             "mask_source": obj.meta.get("mask_source"),
             "roi": list(prediction.roi) if prediction else None,
@@ -229,6 +244,15 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         commit_folder(tmp, dest, overwrite=owned is not None)
     publish_pending(dest)
     return record, False
+
+
+def _shared_root(pending: Path, args: argparse.Namespace) -> Path | None:
+    """Where a layout's files shared by every object wait until result.json records them: rnb-neus2's folders, and
+    with --sfm the Meshroom layouts' flat output folder (None: the object's own folder)."""
+    if args.layout == "rnb-neus2" or args.sfm:
+        pending.mkdir(exist_ok=True)
+        return pending
+    return None
 
 
 def _layout_intrinsics(args: argparse.Namespace, shape: tuple[int, int]) -> np.ndarray | None:
@@ -267,6 +291,43 @@ def _view_order(objects: list[Path], views_file: str | None) -> list[Path]:
                  if items]
         raise UsageError(f"--views {views_file}: {'; '.join(parts)}")
     return [by_name[n.removesuffix(".data")] for n in names]
+
+
+def _find_inputs(args: argparse.Namespace) -> tuple[list[Any], dict[str, Any] | None]:
+    """The objects to predict (object folders, or with ``--sfm`` the SfMData's poses) and the parsed SfMData; an
+    output among the inputs is refused here, before anything runs."""
+    if (args.input is None) == (args.sfm is None):
+        raise UsageError("give an input folder or --sfm FILE (one of the two)")
+    if args.sfm is None:
+        objects = find_objects(args.input)
+        refuse_overlap(args.output, [args.input, *objects])
+        return objects, None
+    if args.layout not in MESHROOM_LAYOUTS:
+        raise UsageError(f"--sfm writes the files of a Meshroom node: --layout {' or '.join(MESHROOM_LAYOUTS)}")
+    try:
+        poses, data = read_sfm(args.sfm)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    refuse_overlap(args.output, sorted({image.parent for pose in poses for image in pose.images}))
+    return poses, data
+
+
+def _check_sfm_outputs(out: Path, layout: str) -> dict[str, str]:
+    """The SfMData files ``layout`` writes into OUT (name -> image suffix); one that is there already is replaced
+    only when every view it lists points into OUT (an earlier run's), never a file of the user's."""
+    files = MESHROOM_WRITERS["meshroom-plugin" if layout == "meshroom" else layout]
+    for name in files:
+        target = out / name
+        if not target.exists():
+            continue
+        try:
+            views = json.loads(target.read_text()).get("views", [])
+            ours = all(overlap(Path(v["path"]).parent, out) == "is" for v in views)
+        except (OSError, ValueError, AttributeError, KeyError, TypeError):
+            ours = False
+        if not ours:
+            raise UsageError(f"{target}: exists and lists images outside {out}; it is not replaced (move it away)")
+    return files
 
 
 def _check_cameras(cameras: str | None, out: Path, layout: str, count: int) -> bytes | None:
@@ -340,15 +401,16 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         raise UsageError(f"--shading on / --refine-shading needs at least {MIN_IMAGES} images, got --max-images "
                          f"{args.max_images}")
     layout_frame(args.layout, args.frame)  # a frame the layout's tool cannot read is refused before anything runs
-    objects = find_objects(args.input)
-    refuse_overlap(args.output, [args.input, *objects])
-    _check_unique_names(objects)
-    objects = _view_order(objects, args.views)
+    objects, sfm = _find_inputs(args)
+    if sfm is None:
+        _check_unique_names(objects)
+        objects = _view_order(objects, args.views)
     layout = LAYOUTS[args.layout]
     check_object_names([_object_name(f) for f in objects], layout.shared_folders, layout.name_suffixes)
     views = view_names(objects, args.layout)
     _check_surface_options(args)
     cameras = _check_cameras(args.cameras, Path(args.output), args.layout, len(objects))
+    sfm_files = _check_sfm_outputs(Path(args.output), args.layout) if sfm is not None else {}
     out = prepare_output(Path(args.output))
     proc = start_processes(args)
     try:
@@ -375,7 +437,12 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         gathered = gather_all(results, len(objects), proc)
     finally:
         teardown(proc)
-    failures = [(objects[i].name, reason) for i, (_, _, reason) in enumerate(gathered) if reason is not None]
+    failures = [(_object_name(objects[i]), reason) for i, (_, _, reason) in enumerate(gathered) if reason is not None]
+    if proc.is_main and sfm is not None:  # normalMaps.sfm, albedoMaps.sfm, ...: one view per pose that succeeded
+        done = {pose.pose_id for pose, (record, _, _) in zip(objects, gathered, strict=True) if record is not None}
+        for name, suffix in sfm_files.items():
+            images = {pid: out.resolve() / f"{pid}{suffix}" for pid in done if (out / f"{pid}{suffix}").is_file()}
+            write_view_sfm(sfm, out / name, images, objects)
     if proc.is_main and cameras is not None and not (out / "cameras.npz").exists():
         atomic_write(out / "cameras.npz", lambda tmp: tmp.write_bytes(cameras))  # RNb-NeuS2's cameras, as given
     if proc.is_main:
@@ -394,7 +461,12 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``predict`` to the ``geoprior`` command line."""
     p = subparsers.add_parser("predict", help="normal maps for an object folder or a folder of objects")
-    p.add_argument("input", help="object folder (images, optional mask.png / GT), or a folder of them")
+    p.add_argument("input", nargs="?", default=None,
+                   help="object folder (images, optional mask.png / GT), or a folder of them (or --sfm)")
+    p.add_argument("--sfm", metavar="FILE", default=None,
+                   help="AliceVision SfMData (.sfm JSON) instead of a folder: one object per pose (its views, one "
+                        "light each); writes <poseId>_normals.png/.exr, _normals_w.exr (world frame), albedo and "
+                        "normalMaps.sfm / albedoMaps.sfm into OUTPUT, as --layout meshroom-plugin or alicevision")
     p.add_argument("-o", "--output", required=True, help="output folder; results go to OUTPUT/<object>/")
     model_options(p, multi_seed=False)
     p.add_argument("--max-images", type=positive_int, default=None,
@@ -411,9 +483,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="camera frame of the normals and meshes written (default: the layout's; diligent = opengl: "
                         "x right, y up, z toward the camera; opencv: x right, y down, z forward)")
     p.add_argument("--layout", choices=tuple(LAYOUTS), default="ours",
-                   help="file names and encodings: ours (default), meshroom (<object>_normals.png 16-bit, ...), "
-                        "rnb-neus2 (OUTPUT/normal|mask|albedo/000.png, ... in view order), bini (normal_map.png, "
-                        "mask.png, K.txt for BiNI's script); see README 'Outputs'")
+                   help="file names and encodings: ours (default), meshroom-plugin (= meshroom) and alicevision "
+                        "(the two Meshroom photometric-stereo writers: <view>_normals.png/.exr, ...), rnb-neus2 "
+                        "(OUTPUT/normal|mask|albedo/000.png, ... in view order), bini (normal_map.png, mask.png, K.txt "
+                        "for BiNI's script); see README 'Outputs'")
     p.add_argument("--views", metavar="FILE", default=None,
                    help="the objects' order, one object folder name per line (rnb-neus2: the camera order its "
                         "cameras.npz follows; default: sorted by name)")

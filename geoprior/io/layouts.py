@@ -2,12 +2,10 @@
 
 - ``ours`` (default): ``normal.png`` (8-bit) [+ ``normal16.png``, ``normal.exr``, ``normal.npy`` on request],
   ``mask.png``, ``albedo.png`` [+ ``albedo.exr``] when an albedo is given; DiLiGenT frame by default.
-- ``meshroom``: what the Meshroom photometric-stereo nodes (mrSDMUniPS, mrLINOUniPS, mrUniMSPS; node outputs
-  ``<POSE_ID>_normals.png`` / ``.exr`` and ``<POSE_ID>_albedo.png``, README and node descriptions of
-  github.com/meshroomHub/mrSDMUniPS) write, so their node's output can be swapped for ours: ``<view>_normals.png``
-  16-bit ``round((n + 1) / 2 * 65535)`` with background 32768 (the encoded zero vector), ``<view>_normals.exr``
-  float32 with background 0 (with ``exr``), ``<view>_mask.png``, ``<view>_albedo.png`` (16-bit, linear); OpenGL
-  camera frame by default (x right, y up, z toward the camera; the nodes' switch also allows OpenCV).
+- ``meshroom-plugin`` and ``alicevision``: the files of Meshroom's two photometric-stereo writers, the meshroomHub
+  nodes and AliceVision's own node (:mod:`geoprior.io.meshroom` says which file and function each follows);
+  ``meshroom`` is another name for ``meshroom-plugin`` (the nodes of meshroomHub, which it followed from the
+  start; since issue 36 with their truncated PNG16 encoding, background 32767).
 - ``rnb-neus2``: RNb-NeuS2's data folder (README "Data Convention" and ``tests/synthetic_scene.py`` of
   github.com/RobinBruneau/RNb-NeuS2): ``normal/<view>.png`` (16-bit ``round((n + 1) / 2 * 65535)``, RGB = x, y, z,
   0 outside the mask), ``mask/<view>.png`` (8-bit 0 / 255), optional ``albedo/<view>.png`` (16-bit), camera frame
@@ -35,6 +33,7 @@ import numpy as np
 from geoprior.frames import FRAMES, Frame
 from geoprior.io.atomic import atomic_write_text
 from geoprior.io.images import write_albedo, write_mask, write_normal_exr, write_normal_npy, write_normal_png
+from geoprior.io.meshroom import write_meshroom_files
 
 __all__ = ["LAYOUTS", "Layout", "layout_frame", "write_intrinsics_matrix", "write_layout"]
 
@@ -53,11 +52,19 @@ class Layout:
     name_suffixes: tuple[str, ...] = ()
 
 
+_MESHROOM_SUFFIXES = ("_normals.png", "_normals.exr", "_normals_w.exr", "_normals_w.png", "_mask.png", "_albedo.png",
+                      "_albedo.exr")
+
 LAYOUTS: dict[str, Layout] = {
     "ours": Layout("ours", "diligent", tuple(FRAMES), "geoprior (README, 'Outputs')"),
-    "meshroom": Layout("meshroom", "opengl", ("opengl", "opencv"),
-                       "meshroomHub/mrSDMUniPS node outputs; shared psCommon encoding of the Meshroom PS nodes",
-                       name_suffixes=("_normals.png", "_normals.exr", "_mask.png", "_albedo.png")),
+    "meshroom-plugin": Layout("meshroom-plugin", "opengl", ("opengl", "opencv"),
+                              "meshroomHub/mrSDMUniPS meshroom/SDM-UniPS/SDM-UniPS.py node outputs",
+                              name_suffixes=_MESHROOM_SUFFIXES),
+    "meshroom": Layout("meshroom", "opengl", ("opengl", "opencv"), "= meshroom-plugin (meshroomHub nodes)",
+                       name_suffixes=_MESHROOM_SUFFIXES),
+    "alicevision": Layout("alicevision", "opencv", ("opencv",),
+                          "alicevision/AliceVision src/aliceVision/photometricStereo/photometricDataIO.cpp "
+                          "writePSResults", name_suffixes=_MESHROOM_SUFFIXES),
     "rnb-neus2": Layout("rnb-neus2", "opengl", ("opengl", "diligent"),
                         "RobinBruneau/RNb-NeuS2 README 'Data Convention', tests/synthetic_scene.py",
                         shared_folders=("normal", "mask", "albedo", "cameras.npz")),
@@ -102,6 +109,7 @@ def write_layout(
     root: str | Path | None = None,
     overwrite: bool = False,
     intrinsics: np.ndarray | None = None,
+    rotation: np.ndarray | None = None,
 ) -> list[str]:
     """Write one object's normals [H, W, 3] (geoprior's frame), mask [H, W] bool and optional linear albedo
     [H, W, 3] in ``layout`` (module docstring) -> the written paths, relative to ``folder``.
@@ -109,7 +117,9 @@ def write_layout(
     folder: the object's output folder (may be a staging folder). view: the object's name. formats: extra
     normal formats of ``ours`` / ``meshroom`` ("png16", "exr", "npy"). root: where ``rnb-neus2``'s normal/, mask/
     and albedo/ go (default: ``folder``'s parent); its files are listed as ``../normal/<view>.png`` etc. when root
-    is that parent. intrinsics: the camera's 3 x 3 pixel matrix, written as ``K.txt`` by ``bini``.
+    is that parent; the Meshroom layouts write into root when it is given (one flat folder, as the nodes do).
+    intrinsics: the camera's 3 x 3 pixel matrix, written as ``K.txt`` by ``bini``. rotation: the SfMData pose's
+    world -> camera rotation [3, 3], for the Meshroom layouts' world-frame normals.
     """
     folder = Path(folder)
     used = layout_frame(layout, frame)
@@ -134,13 +144,13 @@ def write_layout(
             written.append(write_intrinsics_matrix(folder / "K.txt", intrinsics))
         if albedo is not None:
             written.append(write_albedo(folder / "albedo.png", albedo, mask))
-    elif layout == "meshroom":
-        written.append(write_normal_png(folder / f"{view}_normals.png", normals, 16, mask=mask, frame=used))
-        if "exr" in formats:
-            written.append(write_normal_exr(folder / f"{view}_normals.exr", normals, mask=mask, frame=used))
-        written.append(write_mask(folder / f"{view}_mask.png", mask))
-        if albedo is not None:
-            written.append(write_albedo(folder / f"{view}_albedo.png", albedo, mask, bits=16))
+    elif layout in ("meshroom", "meshroom-plugin", "alicevision"):
+        writer = "meshroom-plugin" if layout == "meshroom" else layout
+        exr = "exr" in formats or writer == "alicevision" or root is not None  # the .sfm outputs point to EXR
+        written += write_meshroom_files(Path(root) if root is not None else folder, view, normals, mask,
+                                        writer=writer, frame=used, albedo=albedo, rotation=rotation, exr=exr)
+        if root is not None:
+            return [str(p) for p in written]
     else:  # rnb-neus2
         base = Path(root) if root is not None else folder.parent
         for sub in ("normal", "mask") + (("albedo",) if albedo is not None else ()):

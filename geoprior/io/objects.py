@@ -40,8 +40,10 @@ __all__ = [
     "object_mask",
     "describe_object",
     "detect_format",
+    "files_fingerprint",
     "input_fingerprint",
     "read_diligent",
+    "read_image_files",
     "read_image_folder",
     "read_luces",
     "read_normal_gt",
@@ -527,10 +529,33 @@ def input_fingerprint(path: PathLike) -> dict[str, Any]:
     if _companion(folder / "filenames.txt"):
         taken.update((file.relative_to(folder).as_posix(), file) for file in _listed_files(folder,
                                                                                            folder / "filenames.txt"))
+    return {"path": str(folder), **_files_digest(taken)}
+
+
+def _files_digest(taken: dict[str, Path]) -> dict[str, Any]:
     digest = xxhash.xxh3_128()
     for name in sorted(taken):
         digest.update(f"{name}\0{taken[name].stat().st_size}\0{file_digest(taken[name])}\n".encode())
-    return {"path": str(folder), "files": len(taken), "digest": f"{HASH_NAME}:{digest.hexdigest()}"}
+    return {"files": len(taken), "digest": f"{HASH_NAME}:{digest.hexdigest()}"}
+
+
+def files_fingerprint(files: Sequence[Path], source: str) -> dict[str, Any]:
+    """The identity of an object given as a list of image files (``source``: where the list came from, e.g. an
+    SfMData file and pose): the list's resolved paths, in order, and a digest of their contents."""
+    resolved = [Path(f).resolve() for f in files]
+    return {"path": source, **_files_digest({f"{k:06d}:{f}": f for k, f in enumerate(resolved)})}
+
+
+def read_image_files(files: Sequence[PathLike], name: str) -> PSObject:
+    """An object from an explicit list of image files (all one size and bit depth), in that order; no mask, GT or
+    lights (the whole frame is the object)."""
+    paths = [Path(f) for f in files]
+    for path in paths:
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such image file ({name})")
+    images, bit_depth = _read_stack(paths, Path(name))
+    return PSObject(name=name, images=images, files=paths, bit_depth=bit_depth,
+                    meta={"normal_file": None, "mask_source": None})
 
 
 def detect_format(path: PathLike) -> Literal["diligent", "luces", "ps_folder", "image_folder"]:
