@@ -437,7 +437,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         gathered = gather_all(results, len(objects), proc)
     finally:
         teardown(proc)
-    failures = [(objects[i].pose_id if isinstance(objects[i], SfmPose) else objects[i].name, reason) for i, (_, _, reason) in enumerate(gathered) if reason is not None]
+    labels = [o.pose_id if isinstance(o, SfmPose) else o.name for o in objects]  # obj1.data, or a pose id
+    failures = [(labels[i], reason) for i, (_, _, reason) in enumerate(gathered) if reason is not None]
     if proc.is_main and sfm is not None:  # normalMaps.sfm, albedoMaps.sfm, ...: one view per pose that succeeded
         done = {pose.pose_id for pose, (record, _, _) in zip(objects, gathered, strict=True) if record is not None}
         for name, suffix in sfm_files.items():
