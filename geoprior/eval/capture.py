@@ -14,6 +14,7 @@ Spread of a set of lights: the mean angle of their unit directions from their me
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -274,7 +275,9 @@ def _lighting(images: np.ndarray, mask: np.ndarray, chosen: np.ndarray, names: S
         small_images = np.stack([cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in small_images])
         small_mask = cv2.resize(mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
     prior = balloon_normals(small_mask)
-    fit = uncalibrated_ps(small_images, small_mask, prior, mode="on")
+    with warnings.catch_warnings():  # a degenerate stack (e.g. a flat unmasked frame) warns inside numpy
+        warnings.simplefilter("ignore", RuntimeWarning)
+        fit = uncalibrated_ps(small_images, small_mask, prior, mode="on")
     lights = fit.lights.astype(np.float64)
     used = np.isfinite(lights).all(axis=1)
     measures["lights_fitted"] = int(used.sum())
