@@ -380,12 +380,16 @@ def check_capture(images: np.ndarray, mask: np.ndarray | None = None, *, names: 
                         None if calibrated is None else np.asarray(calibrated, np.float64), names)
 
 
-def check_object(obj: PSObject) -> CaptureCheck:
+def check_object(obj: PSObject, indices: np.ndarray | Sequence[int] | None = None) -> CaptureCheck:
     """:func:`check_capture` on an object read by :func:`geoprior.io.objects.read_object` (its mask, file names
-    and calibrated lights, which only the picture and the comparison read)."""
-    names = [f.name for f in obj.files] if obj.files else None
+    and calibrated lights, which only the picture and the comparison read); ``indices`` [K']: check only these
+    images (e.g. the subset ``predict --max-images`` uses), default all."""
+    chosen = np.arange(obj.num_images) if indices is None else np.asarray(indices, dtype=np.int64)
+    names = [obj.files[i].name for i in chosen] if obj.files else [f"#{i + 1}" for i in chosen]
     level = 1.0 if obj.bit_depth in (8, 16) else None
-    return check_capture(obj.images, obj.mask, names=names, name=obj.name, level=level, calibrated=obj.light_dirs)
+    calibrated = obj.light_dirs[chosen] if obj.light_dirs is not None else None
+    return check_capture(obj.images[chosen], obj.mask, names=names, name=obj.name, level=level,
+                         calibrated=calibrated)
 
 
 _NOT_IMAGES = frozenset({"mask.png", *(name.lower() for name, _ in GT_NORMAL_FILES)})
