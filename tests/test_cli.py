@@ -81,7 +81,8 @@ def test_python_dash_m_runs(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------------------- predict
 
 
-def test_predict_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_predict_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                     caplog: pytest.LogCaptureFixture) -> None:
     pytest.importorskip("OpenEXR")
     obj = write_sphere_object(tmp_path / "in" / "sphere.data")
     out = tmp_path / "out"
@@ -99,6 +100,8 @@ def test_predict_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert len(result["images"]) == 4 and all(name.startswith("L") for name in result["images"])
     assert result["preset"] == "micro" and result["working_size"] == 32
     assert result["mask_source"] == "mask.png (grey value > 0)"
+    assert [f["code"] for f in result["capture_findings"]] == ["too_few_images"]  # 4 images: the check warned
+    assert "sphere: capture: too_few_images: 4 image(s)" in caplog.text  # logged before the network ran
     normals = np.load(folder / "normal.npy")
     assert normals.shape == (48, 56, 3) and normals.dtype == np.float32
     # The reported MAE, recomputed from the written normals and the sphere's true normals (the official formula

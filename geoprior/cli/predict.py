@@ -20,13 +20,14 @@ import numpy as np
 
 from geoprior.distributed import gather_all, shard, teardown
 from geoprior.errors import UsageError
+from geoprior.eval.capture import check_object
 from geoprior.eval.runner import find_objects, run_object
 from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
 from geoprior.io.identity import finished_record, object_identity
 from geoprior.io.images import write_error_map, write_tiled_preview
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
 from geoprior.io.objects import PSObject, read_object
-from geoprior.predict import Predictor
+from geoprior.predict import Predictor, select_images
 from geoprior.shading import MIN_IMAGES, THRESHOLDS
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
 
@@ -152,6 +153,9 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             return done, True
         replace = True  # ours, with a file missing: redo it
     obj = read_object(folder)
+    capture = check_object(obj, select_images(obj.num_images, args.max_images, args.seed))  # before the network
+    for finding in capture.findings:
+        _logger.warning("%s: capture: %s", name, finding.line())
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
                         protocol=args.protocol, shading=shading_mode_of(args))
     stage = result.refinement
@@ -190,6 +194,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "layout": args.layout,
             "settings": settings,
             "shading": _shading_record(result.shading, stage),
+            "capture_findings": [finding.to_json() for finding in capture.findings],
             "surface": _surface_summary(surface_record),
             "outputs": written + ["result.json"],
         }
