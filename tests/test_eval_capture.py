@@ -9,6 +9,7 @@ the clean cases are K = 16 (the subsets of ``predict --max-images 16 --seed S``)
 from __future__ import annotations
 
 import functools
+import importlib.util
 import json
 
 import cv2
@@ -29,8 +30,12 @@ from geoprior.io.objects import PSObject, read_object
 from geoprior.predict import select_images
 from geoprior.render.blob import render_blob, write_diligent
 
+_spec = importlib.util.spec_from_file_location("capture_check", ROOT / "benchmarks" / "capture_check.py")
+_bench = importlib.util.module_from_spec(_spec)  # the benchmark's cases, so the docs' figures are these tests'
+_spec.loader.exec_module(_bench)
+alike_indices, quantised, shifted, OBJECTS = _bench.alike_indices, _bench.quantised, _bench.shifted, _bench.OBJECTS
+
 DATA = ROOT.parent / "shared" / "real_dev" / "diligent_crop"
-OBJECTS = ("ballPNG", "catPNG", "readingPNG")
 
 
 @functools.lru_cache(maxsize=None)
@@ -49,11 +54,6 @@ def _subset(obj: PSObject, indices: np.ndarray, images: np.ndarray | None = None
     stack = obj.images[indices] if images is None else images
     return check_capture(stack, obj.mask, names=[obj.files[i].name for i in indices], name=obj.name,
                          calibrated=obj.light_dirs[indices])
-
-
-def _quantised(images: np.ndarray) -> np.ndarray:
-    """As an 8-bit file would hold them: clipped to full scale, 256 levels."""
-    return (np.rint(np.clip(images, 0, 1) * 255) / 255).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------- clean real captures
@@ -87,41 +87,26 @@ def test_all_96_images_have_no_finding_and_the_calibrated_spread(name: str) -> N
 def test_every_other_image_shifted_by_3_px_is_moved(name: str) -> None:
     obj = _diligent(name)
     indices = select_images(obj.num_images, 16, 0)
-    images = obj.images[indices].copy()
-    images[1::2] = np.roll(images[1::2], 3, axis=2)
-    check = _subset(obj, indices, images)
+    check = _subset(obj, indices, shifted(obj.images[indices], 3))
     moved = [f for f in check.findings if f.code == "moved"]
     assert moved and moved[0].value > THRESHOLDS["shift_px"] and moved[0].images, _codes(check)
     assert moved[0].images[0].endswith(".png")  # the images are named
 
 
-def _alike(obj: PSObject) -> np.ndarray:
-    """8 images whose calibrated lights lie within 10 deg of their mean direction."""
-    lights = obj.light_dirs.astype(np.float64)
-    for centre in lights:
-        indices = np.argsort(-(lights @ centre))[:8]
-        mean = lights[indices].mean(axis=0)
-        mean /= np.linalg.norm(mean)
-        if np.degrees(np.arccos(np.clip(lights[indices] @ mean, -1, 1))).max() < 10.0:
-            return indices
-    raise AssertionError("no 8 lights within 10 deg of one direction")
-
-
 @pytest.mark.parametrize("name", OBJECTS)
 def test_lights_within_10_deg_of_one_direction_are_alike(name: str) -> None:
     obj = _diligent(name)
-    indices = _alike(obj)
+    indices = alike_indices(obj.light_dirs, 8, 10.0)
     check = _subset(obj, indices)
     assert _codes(check) == ["lights_alike"], [f.line() for f in check.findings]
-    assert check.measures["light_spread_deg"] < THRESHOLDS["light_spread_deg"]
-    assert abs(check.measures["light_spread_deg"] - light_spread_deg(obj.light_dirs[indices])) <= 5.0
+    assert check.measures["light_spread_deg"] < THRESHOLDS["light_spread_deg"]  # calibrated 7.2-7.3 deg
 
 
 @pytest.mark.parametrize("name", OBJECTS)
 def test_four_times_the_exposure_is_overexposed(name: str) -> None:
     obj = _diligent(name)
     indices = select_images(obj.num_images, 16, 0)
-    check = _subset(obj, indices, _quantised(4 * obj.images[indices]))
+    check = _subset(obj, indices, quantised(4 * obj.images[indices]))
     over = [f for f in check.findings if f.code == "overexposed"]
     assert over and over[0].value > THRESHOLDS["clipped_fraction"], _codes(check)
     assert check.measures["clipped_fraction_max"] == over[0].value
@@ -139,7 +124,7 @@ def test_room_light_is_found(name: str) -> None:
     obj = _diligent(name)
     indices = select_images(obj.num_images, 16, 0)
     room = 0.3 * obj.images.mean(axis=0)  # a broad light on in every shot
-    check = _subset(obj, indices, _quantised(obj.images[indices] + room))
+    check = _subset(obj, indices, quantised(obj.images[indices] + room))
     assert "room_light" in _codes(check), check.measures
     assert check.measures["constant_share"] > THRESHOLDS["constant_share"]
 

@@ -53,7 +53,8 @@ CODES = ("mixed_files", "too_few_images", "duplicates", "moved", "overexposed", 
 
 _DARK_LEVEL = 0.01  # of full scale: a pixel this dark holds no shading (2.5 of 255 levels)
 _CLIP_LEVEL = 0.998  # of full scale: a channel this bright is clipped
-_MAX_SIDE = 384  # registration and the light fit work on images at most this large (shifts scaled back)
+_MAX_SIDE = 384  # registration works on images at most this large (shifts scaled back to full size)
+_FIT_SIDE = 160  # the light fit on images at most this large: a global fit, a few thousand pixels fix it
 _LISTED = 12
 
 
@@ -268,7 +269,7 @@ def _lighting(images: np.ndarray, mask: np.ndarray, chosen: np.ndarray, names: S
     ones), resolved with :func:`balloon_normals`; then the constant share of the fit, read only when the lights
     differ enough to tell a constant from a common light. -> (findings, directions [K, 3] or None)."""
     height, width = mask.shape
-    scale = min(1.0, _MAX_SIDE / max(height, width))
+    scale = min(1.0, _FIT_SIDE / max(height, width))
     small_images, small_mask = images[chosen], mask
     if scale < 1.0:
         size = (max(1, round(width * scale)), max(1, round(height * scale)))
@@ -345,7 +346,8 @@ def check_capture(images: np.ndarray, mask: np.ndarray | None = None, *, names: 
     names = tuple(names) if names is not None else tuple(f"#{k + 1}" for k in range(num))
     if len(names) != num:
         raise ValueError(f"{len(names)} names for {num} images")
-    images = np.nan_to_num(images)
+    if not np.isfinite(images.sum()):  # one pass finds any NaN / Inf; copy only then
+        images = np.nan_to_num(images)
     level = level if level is not None else max(1.0, float(images.max()))
     grey = _grey(images)
     masked = mask is not None
@@ -388,7 +390,8 @@ def check_object(obj: PSObject, indices: np.ndarray | Sequence[int] | None = Non
     names = [obj.files[i].name for i in chosen] if obj.files else [f"#{i + 1}" for i in chosen]
     level = 1.0 if obj.bit_depth in (8, 16) else None
     calibrated = obj.light_dirs[chosen] if obj.light_dirs is not None else None
-    return check_capture(obj.images[chosen], obj.mask, names=names, name=obj.name, level=level,
+    images = obj.images if indices is None else obj.images[chosen]  # all: no copy
+    return check_capture(images, obj.mask, names=names, name=obj.name, level=level,
                          calibrated=calibrated)
 
 
