@@ -65,6 +65,8 @@ def test_predict_report_holds_every_picture_and_the_table(results: dict[str, Pat
     assert len(bars) == 4  # one colour bar per error map
     np.testing.assert_array_equal(bars[0][0, 0], cv2.applyColorMap(np.zeros((1, 1), np.uint8), cv2.COLORMAP_JET)[0, 0])
     assert "0&deg;" in page and "90&deg;" in page and "30&deg;" in page
+    dome = page[page.index("<h2>dome</h2>"):]
+    assert "<li><b>too_few_images</b>: 5 image(s)" in dome  # its capture findings beside its results (5 images)
 
 
 def test_eval_report_table_and_curve(results: dict[str, Path]) -> None:

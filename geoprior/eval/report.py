@@ -1,8 +1,9 @@
 """The HTML report over a ``predict`` or ``eval`` output (``geoprior report RESULTS -o report.html``), one file.
 
 The page needs no network and no script: every image is inlined as a ``data:`` URI. ``predict`` folders
-(RESULTS/<object>/result.json): a table (MAE, images used, time, frame, layout) and per object the input preview,
-the normal map, the error maps with their colour bars, the albedo and the surface preview / depth where present.
+(RESULTS/<object>/result.json): a table (MAE, images used, time, frame, layout) and per object the capture
+check's findings, the input preview, the normal map, the error maps with their colour bars, the albedo and the
+surface preview / depth where present.
 ``eval`` outputs (a ``--json`` summary or a ``--records`` folder of <object>.json): the table object x K and,
 when several K were run, the MAE-versus-K curve (inline SVG).
 """
@@ -104,7 +105,21 @@ def _predict_section(folder: Path, record: dict, bar: str) -> str:
         uri = _file_uri(folder / file_name) if file_name in record.get("outputs", []) else None
         if uri:
             figures.append(_figure(uri, caption))
-    return f'<div class="object"><h2>{html.escape(name)}</h2>\n' + "\n".join(figures) + "</div>"
+    return (f'<div class="object"><h2>{html.escape(name)}</h2>\n' + _findings(record) + "\n".join(figures)
+            + "</div>")
+
+
+def _findings(record: dict) -> str:
+    """The capture check's findings of a result.json (``capture_findings``; nothing for an older result)."""
+    findings = record.get("capture_findings")
+    if findings is None:
+        return ""
+    if not findings:
+        return '<p class="findings">capture check: no findings</p>\n'
+    items = "".join(f"<li><b>{html.escape(str(f.get('code')))}</b>: {html.escape(str(f.get('message')))}"
+                    f"{' [' + html.escape(', '.join(f.get('images', [])[:12])) + ']' if f.get('images') else ''}"
+                    f"; {html.escape(str(f.get('advice')))}</li>" for f in findings)
+    return f'<p class="findings">capture check (docs/capture.md):</p><ul class="findings">{items}</ul>\n'
 
 
 def _predict_report(root: Path, folders: list[Path]) -> tuple[str, int]:
