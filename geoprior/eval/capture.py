@@ -13,7 +13,6 @@ Spread of a set of lights: the mean angle of their unit directions from their me
 
 from __future__ import annotations
 
-import logging
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -32,8 +31,6 @@ from geoprior.shading.factor import factorise, intensity_matrix
 
 __all__ = ["CODES", "THRESHOLDS", "CaptureCheck", "Finding", "balloon_normals", "check_capture", "check_folder",
            "check_object", "light_coverage_image", "light_spread_deg", "write_light_coverage"]
-
-_logger = logging.getLogger(__name__)
 
 #: The bounds of the findings (docs/capture.md says why each is where it is, and what was measured).
 THRESHOLDS: dict[str, float] = {
@@ -80,6 +77,7 @@ class Finding:
         return f"{self.code}: {self.message}{listed}; {self.advice}"
 
     def to_json(self) -> dict[str, Any]:
+        """The finding as a JSON-ready dict (code, message, advice, images, value, threshold)."""
         return {"code": self.code, "message": self.message, "advice": self.advice, "images": list(self.images),
                 "value": self.value, "threshold": self.threshold}
 
@@ -105,6 +103,7 @@ class CaptureCheck:
         return not self.findings
 
     def to_json(self) -> dict[str, Any]:
+        """The check as a JSON-ready dict: object, num_images, ok, findings, measures, fitted_lights [K][3]."""
         lights = None if self.lights is None else [[None if not np.isfinite(v) else round(float(v), 5) for v in row]
                                                    for row in self.lights]
         return {"object": self.name, "num_images": self.num_images, "ok": self.ok,
