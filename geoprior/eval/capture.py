@@ -38,7 +38,7 @@ THRESHOLDS: dict[str, float] = {
     "light_spread_deg": 15.0,  # fitted lights' mean angle from their mean direction, at least
     "clipped_fraction": 0.05,  # share of an image's object pixels at the clipping level, at most
     "dark_fraction": 0.90,  # share of an image's object pixels below 1 % of full scale, at most
-    "shift_px": 2.0,  # an image's registration shift against the median image, at most
+    "shift_px": 1.5,  # an image's registration shift against the median image, at most
     "constant_share": 0.15,  # share of the object's mean brightness a per-pixel constant explains, at most
     "background_ratio": 0.25,  # (no mask) median border brightness over the object's, at most
     "duplicate_difference": 0.005,  # relative L1 difference of two images' thumbnails, at least
@@ -188,8 +188,27 @@ def _exposure(images: np.ndarray, mask: np.ndarray, level: float, names: Sequenc
     return found, bad
 
 
-def _window(shape: tuple[int, int]) -> np.ndarray:
-    return cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_32F)
+def _phase_shift(reference_spectrum: np.ndarray, image: np.ndarray, window: np.ndarray, radius: int) -> np.ndarray:
+    """The (x, y) shift of ``image`` [H, W] against the reference (its windowed ``rfft2``): the peak of the
+    phase correlation within ``radius`` px (a larger apparent shift is a highlight or a shadow, not motion),
+    refined to a fraction of a pixel by a parabola through the peak and its neighbours on each axis."""
+    height, width = image.shape
+    cross = np.fft.rfft2(image * window) * np.conj(reference_spectrum)
+    surface = np.fft.irfft2(cross / (np.abs(cross) + 1e-12), s=(height, width))
+    steps = np.arange(-radius, radius + 1)
+    near = surface[np.ix_(steps % height, steps % width)]
+    row, col = np.unravel_index(int(np.argmax(near)), near.shape)
+
+    def refine(left: float, centre: float, right: float) -> float:
+        curve = left - 2 * centre + right
+        return 0.0 if curve >= 0 else 0.5 * (left - right) / curve
+
+    dy, dx = int(steps[row]), int(steps[col])
+    y = dy + refine(surface[(dy - 1) % height, dx % width], surface[dy % height, dx % width],
+                    surface[(dy + 1) % height, dx % width])
+    x = dx + refine(surface[dy % height, (dx - 1) % width], surface[dy % height, dx % width],
+                    surface[dy % height, (dx + 1) % width])
+    return np.array([x, y])
 
 
 def _edges(grey: np.ndarray) -> np.ndarray:
@@ -202,12 +221,15 @@ def _edges(grey: np.ndarray) -> np.ndarray:
 
 
 def _motion(grey: np.ndarray, mask: np.ndarray, names: Sequence[str], measures: dict[str, Any]) -> list[Finding]:
-    """Phase correlation of each image's edges against the median image's, in full-size pixels."""
+    """Phase correlation of each image's edges against the median image's (of up to about 32 images spread
+    over the stack), in full-size pixels."""
     small, small_mask, scale = _shrink(grey, mask)
     edges = np.stack([_edges(g) for g in small])
-    reference = np.median(edges, axis=0).astype(np.float32)
-    window = _window(reference.shape)
-    shifts = np.array([cv2.phaseCorrelate(reference, e, window)[0] for e in edges]) / scale  # [K, 2] (x, y)
+    reference = np.median(edges[::max(1, len(edges) // 32)], axis=0)  # the median of up to ~32 spread images
+    window = cv2.createHanningWindow((reference.shape[1], reference.shape[0]), cv2.CV_64F)
+    spectrum = np.fft.rfft2(reference * window)
+    radius = max(4, round(0.08 * min(reference.shape)))
+    shifts = np.array([_phase_shift(spectrum, e, window, radius) for e in edges]) / scale  # [K, 2] (x, y)
     shifts -= np.median(shifts, axis=0)  # a shift of the whole stack is no motion
     distance = np.hypot(shifts[:, 0], shifts[:, 1])
     measures.update(shift_px_max=float(distance.max()), shift_px_median=float(np.median(distance)))
