@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import subprocess
 import sys
 import time
@@ -157,24 +158,27 @@ def main() -> None:
     for seed in range(3):
         scene = render_blob(seed=seed)
         print(_row("demo blob", f"seed {seed}", check_capture(scene.images, scene.mask, calibrated=scene.light_dirs)))
-    print("\n| object | images | `geoprior check FOLDER` (a new process), s | read + check in process, s | "
-          "of which reading, s |")
+    print("\n| object | images | `geoprior check FOLDER` (a new process): wall s / CPU s | read + check in process: "
+          "wall s / CPU s | of which reading, wall s |")
     print("|---|---:|---:|---:|---:|")
     for name in OBJECTS:
-        commands, totals, reads = [], [], []
+        commands, command_cpu, totals, total_cpu, reads = [], [], [], [], []
         for _ in range(args.repeat):
-            start = time.perf_counter()
+            before, start = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
             subprocess.run([sys.executable, "-m", "geoprior", "check", str(args.data / name)], check=False,
                            stdout=subprocess.DEVNULL)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
             commands.append(time.perf_counter() - start)
-            start = time.perf_counter()
+            command_cpu.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+            start, cpu = time.perf_counter(), time.process_time()
             obj = read_object(args.data / name)
             reads.append(time.perf_counter() - start)
             check_object(obj)
             totals.append(time.perf_counter() - start)
+            total_cpu.append(time.process_time() - cpu)
         check = check_folder(args.data / name)
-        print(f"| {check.name} | {check.num_images} | {np.median(commands):.2f} | {np.median(totals):.2f} | "
-              f"{np.median(reads):.2f} |", flush=True)
+        print(f"| {check.name} | {check.num_images} | {np.median(commands):.2f} / {np.median(command_cpu):.2f} | "
+              f"{np.median(totals):.2f} / {np.median(total_cpu):.2f} | {np.median(reads):.2f} |", flush=True)
     if args.pictures is not None:
         _pictures(args.pictures, args.data)
 
