@@ -57,3 +57,15 @@ def test_json_and_output_folder_for_a_folder_of_objects(tmp_path: Path, capsys: 
         assert json.loads((tmp_path / "out" / name / "check.json").read_text())["object"] == name
         picture = cv2.imread(str(tmp_path / "out" / name / "light_coverage.png"))
         assert picture is not None and picture.shape[2] == 3
+
+
+def test_an_unreadable_object_is_an_error_and_the_others_are_checked(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    root = tmp_path / "captures"
+    _blob(root / "goodPNG")
+    broken = _blob(root / "brokenPNG")
+    (broken / "004.png").write_bytes(b"not a png")
+    status, out, err = run_cli(capsys, "check", root)
+    assert status == 1
+    assert "good: 12 images" in out and "no findings" in out
+    assert "geoprior check: error:" in err and "brokenPNG" in err

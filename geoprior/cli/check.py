@@ -2,8 +2,9 @@
 
 Each object is read as ``predict`` reads it and checked by :func:`geoprior.eval.capture.check_folder`; every
 finding is printed on one line (what, which images, what to do). Exit status 1 when any object has a finding,
-0 when none has. ``--json`` prints the findings and measures as JSON; ``-o DIR`` writes DIR/<object>/check.json
-and the light-coverage picture DIR/<object>/light_coverage.png.
+0 when none has; an object that cannot be read is an error (named; the others are still checked; status 1).
+``--json`` prints the findings and measures as JSON; ``-o DIR`` writes DIR/<object>/check.json and the
+light-coverage picture DIR/<object>/light_coverage.png.
 """
 
 from __future__ import annotations
@@ -40,9 +41,14 @@ def _write(out: Path, check: CaptureCheck) -> None:
 def _cmd_check(args: argparse.Namespace) -> int:
     objects = find_objects(args.input)
     out = prepare_output(Path(args.output)) if args.output else None
-    checks = []
+    checks, failed = [], 0
     for folder in objects:
-        check = check_folder(folder)
+        try:
+            check = check_folder(folder)
+        except (OSError, ValueError) as err:  # one unreadable object must not stop the others
+            print(f"geoprior check: error: {folder}: {err}", file=sys.stderr)
+            failed += 1
+            continue
         checks.append(check)
         if out is not None:
             _write(out, check)
@@ -53,7 +59,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     if args.json:
         json.dump([c.to_json() for c in checks], sys.stdout, indent=2)
         print()
-    return 1 if any(not c.ok for c in checks) else 0
+    return 1 if failed or any(not c.ok for c in checks) else 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
