@@ -8,7 +8,7 @@ the mean of all 96 images added to each); the subset with its first image repeat
 Prints, per case, the findings and the figures the bounds read, then the time of ``geoprior check`` (reading
 included) on each 96-image object.
 
-    python benchmarks/capture_check.py [--data DIR] [--repeat 3] [--pictures docs/capture]
+    python benchmarks/capture_check.py [--data DIR] [--repeat 3] [--pictures docs/capture] [--timing-only]
 
 ``--pictures DIR`` also writes the pictures of docs/capture.md. Not a test: pytest never collects this folder
 (tests/test_eval_capture.py builds its cases with the functions here, so both measure the same).
@@ -138,6 +138,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=DATA)
     parser.add_argument("--repeat", type=int, default=3, help="timing runs per object (the median is printed)")
     parser.add_argument("--pictures", type=Path, default=None, help="also write docs/capture.md's pictures here")
+    parser.add_argument("--timing-only", action="store_true", help="only the timing table")
     args = parser.parse_args()
     from geoprior.eval.capture import check_capture, check_folder, check_object
     from geoprior.io.objects import read_object
@@ -148,14 +149,14 @@ def main() -> None:
           f"{time.strftime('%Y-%m-%d %H:%M')}, load average {os.getloadavg()[0]:.1f}")
     print("| object | case | findings | " + " | ".join(FIGURES) + " |")
     print("|---|---|---|" + "---:|" * len(FIGURES))
-    for name in OBJECTS:
+    for name in () if args.timing_only else OBJECTS:
         obj = read_object(args.data / name)
         for case, (indices, images) in cases(obj).items():
             names = [obj.files[i].name for i in indices]
             calibrated = obj.light_dirs[indices]
             check = check_capture(images, obj.mask, names=names, name=obj.name, calibrated=calibrated)
             print(_row(obj.name, case, check), flush=True)
-    for seed in range(3):
+    for seed in () if args.timing_only else range(3):
         scene = render_blob(seed=seed)
         print(_row("demo blob", f"seed {seed}", check_capture(scene.images, scene.mask, calibrated=scene.light_dirs)))
     print("\n| object | images | `geoprior check FOLDER` (a new process): wall s / CPU s | read + check in process: "
