@@ -21,6 +21,7 @@ import numpy as np
 
 from geoprior.distributed import gather_all, shard, teardown
 from geoprior.errors import UsageError
+from geoprior.eval.capture import check_object
 from geoprior.eval.runner import find_objects, run_object
 from geoprior.io.atomic import atomic_write, atomic_write_text, commit_folder, staging_folder
 from geoprior.io.identity import finished_record, object_identity
@@ -40,7 +41,7 @@ from geoprior.io.ownership import (
     refuse_overlap,
 )
 from geoprior.io.sfm import SfmPose, read_sfm, write_view_sfm
-from geoprior.predict import Predictor
+from geoprior.predict import Predictor, select_images
 from geoprior.shading import MIN_IMAGES, THRESHOLDS
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
 
@@ -190,6 +191,9 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
             return done, True
         # ours, with a file missing (a run stopped half-way): redo it
     obj = read_object(folder) if pose is None else read_image_files(pose.images, pose.pose_id)
+    capture = check_object(obj, select_images(obj.num_images, args.max_images, args.seed))  # before the network
+    for finding in capture.findings:
+        _logger.warning("%s: capture: %s", name, finding.line())
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
                         protocol=args.protocol, shading=shading_mode_of(args))
     stage = result.refinement
@@ -234,6 +238,7 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
             "layout": args.layout,
             "settings": settings,
             "shading": _shading_record(result.shading, stage),
+            "capture_findings": [finding.to_json() for finding in capture.findings],
             "surface": _surface_summary(surface_record),
             "outputs": written + ["result.json"],
         }

@@ -1,8 +1,9 @@
 """The HTML report over a ``predict`` or ``eval`` output (``geoprior report RESULTS -o report.html``), one file.
 
 The page needs no network and no script: every image is inlined as a ``data:`` URI. ``predict`` folders
-(RESULTS/<object>/result.json): a table (MAE, images used, time, frame, layout) and per object the input preview,
-the normal map, the error maps with their colour bars, the albedo and the surface preview / depth where present.
+(RESULTS/<object>/result.json): a table (MAE, images used, time, frame, layout) and per object the capture
+check's findings, the input preview, the normal map, the error maps with their colour bars, the albedo and the
+surface preview / depth where present.
 ``eval`` outputs (a ``--json`` summary or a ``--records`` folder of <object>.json): the table object x K and,
 when several K were run, the MAE-versus-K curve (inline SVG).
 
@@ -155,7 +156,25 @@ def _predict_section(root: Path, folder: Path, record: dict, bar: str) -> str:
                                ("surface preview", "preview.png"), ("depth (16-bit, near = bright)", "depth.png")):
         if file_name in listed:
             figures.append(_figure(_picture(root, folder, file_name), caption))
-    return f'<div class="object"><h2>{html.escape(name)}</h2>\n' + "\n".join(figures) + "</div>"
+    return (f'<div class="object"><h2>{html.escape(name)}</h2>\n' + _findings(record) + "\n".join(figures)
+            + "</div>")
+
+
+def _findings(record: dict) -> str:
+    """The capture check's findings of a result.json (``capture_findings``; nothing for an older result)."""
+    findings = record.get("capture_findings")
+    if not isinstance(findings, list):
+        return ""
+    findings = [f for f in findings if isinstance(f, dict)]
+    if not findings:
+        return '<p class="findings">capture check: no findings</p>\n'
+    def images(finding: dict) -> str:
+        names = finding.get("images")
+        return f" [{html.escape(', '.join(map(str, names[:12])))}]" if isinstance(names, list) and names else ""
+
+    items = "".join(f"<li><b>{html.escape(str(f.get('code')))}</b>: {html.escape(str(f.get('message')))}"
+                    f"{images(f)}; {html.escape(str(f.get('advice')))}</li>" for f in findings)
+    return f'<p class="findings">capture check (docs/capture.md):</p><ul class="findings">{items}</ul>\n'
 
 
 def _number(value: Any) -> bool:
