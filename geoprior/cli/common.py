@@ -20,13 +20,15 @@ from geoprior.distributed import Process, setup_process
 from geoprior.errors import UsageError
 from geoprior.eval.runner import shading_mode
 from geoprior.io.atomic import atomic_write_text
+from geoprior.io.lights import LightSet, read_lights
 from geoprior.models import list_presets
 from geoprior.models.pretrained import load_model
 from geoprior.precision import PRECISIONS
 from geoprior.predict import Predictor
 
-__all__ = ["DTYPES", "GATHER_TIMEOUT", "failure_summary", "int_list", "k_list", "make_predictor", "model_options",
-           "positive_int", "prepare_output", "progress", "resolve_device", "shading_mode_of", "shading_option",
+__all__ = ["DTYPES", "GATHER_TIMEOUT", "failure_summary", "int_list", "k_list", "lights_of", "lights_option",
+           "lights_setting", "make_predictor", "model_options", "positive_int", "prepare_output", "progress",
+           "resolve_device", "shading_mode_of", "shading_option",
            "start_processes", "write_text_atomic"]
 
 
@@ -203,3 +205,30 @@ def shading_option(parser: argparse.ArgumentParser) -> None:
                              "it (one distant light per image), on always, off never; result.json says what ran "
                              "and why; albedo.png is written when it applied (see docs/demo_model.md)")
 
+
+
+def lights_option(parser: argparse.ArgumentParser) -> None:
+    """``--lights FILE|object``."""
+    parser.add_argument("--lights", metavar="FILE|object", default=None,
+                        help="calibrated lights: an RTI .lp, AliceVision's lights .json or DiLiGenT's "
+                             "light_directions.txt (with light_intensities.txt beside it), matched to the images by "
+                             "file name (.lp, named JSON lights) or by order; 'object': each object folder's own "
+                             "DiLiGenT light files. The shading stage then runs calibrated (the network's normals "
+                             "where the images cannot decide); --method woodham uses them for least squares")
+
+
+def lights_of(args: argparse.Namespace) -> LightSet | str | None:
+    """``--lights`` read once before any object runs: a :class:`LightSet`, "object" or None; UsageError when the
+    file cannot be read."""
+    value = getattr(args, "lights", None)
+    if value is None or value == "object":
+        return value
+    try:
+        return read_lights(value)
+    except (OSError, ValueError) as err:
+        raise UsageError(f"--lights {value}: {err}") from None
+
+
+def lights_setting(lights: LightSet | str | None) -> dict[str, Any] | str | None:
+    """What a result made with ``lights`` depends on (its identity): "object", or the files' format and hashes."""
+    return lights.identity() if isinstance(lights, LightSet) else lights

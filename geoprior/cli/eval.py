@@ -29,6 +29,9 @@ from geoprior.predict import Predictor
 from .common import (
     failure_summary,
     k_list,
+    lights_of,
+    lights_option,
+    lights_setting,
     make_predictor,
     model_options,
     positive_int,
@@ -62,6 +65,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     prior.add_argument("--prior-resolution", type=positive_int, default=518,
                        help="square input of the prior, a multiple of 14 (default 518, what both were trained at)")
     shading_option(e)
+    lights_option(e)
     e.add_argument("--k", type=k_list, default=[None], help="image counts, e.g. 1,4,16,all (default all)")
     e.add_argument("--table", choices=("markdown", "csv"), default="markdown", help="printed table format")
     e.add_argument("--json", help="write the summary as JSON")
@@ -79,7 +83,7 @@ _PRIOR_METHODS = ("vggt-depth", "moge-normal")
 def _eval_settings(args: argparse.Namespace, predictor: Predictor | None, source: dict[str, Any]) -> dict[str, Any]:
     """What an object's eval records depend on, stored with them in ``--records``."""
     settings: dict[str, Any] = {"method": args.method, "k": args.k, "seeds": args.seed, "protocol": args.protocol,
-                                "shading": shading_mode_of(args)}
+                                "shading": shading_mode_of(args), "lights": lights_setting(args.light_set)}
     if predictor is not None:
         settings.update(max_res=predictor.max_res, tile_size=predictor.tile_size, dtype=args.dtype,
                         precision=predictor.precision.name, scalable=predictor.scalable,
@@ -101,7 +105,8 @@ def _eval_object(folder: Path, args: argparse.Namespace, predictor: Predictor | 
             if runs is not None:
                 return runs, True
         runs = list(iter_dataset([folder], args.method, predictor=predictor, ks=args.k, seeds=args.seed,
-                                 protocol=args.protocol, prior=prior, shading=shading_mode_of(args)))
+                                 protocol=args.protocol, prior=prior, shading=shading_mode_of(args),
+                                 lights=args.light_set))
     except Exception as err:  # noqa: BLE001 -- one object's failure must not stop the others (or other ranks)
         _logger.debug("%s failed", folder, exc_info=True)
         runs = [ObjectRecord(folder.name, args.method, k, seed, error=f"{type(err).__name__}: {err}")
@@ -149,6 +154,9 @@ def _make_prior(args: argparse.Namespace, device: torch.device):
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     shading_mode_of(args)  # a --shading that does not fit --method fails before any work
+    args.light_set = lights_of(args)
+    if args.light_set is not None and args.method not in ("geounips", "woodham"):
+        raise UsageError(f"--lights is used by --method geounips (the calibrated stage) and woodham, not {args.method}")
     objects = find_objects(args.dataset)
     for target in (args.json, args.csv):
         if target is None:

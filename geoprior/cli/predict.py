@@ -43,6 +43,9 @@ from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surfac
 
 from .common import (
     failure_summary,
+    lights_of,
+    lights_option,
+    lights_setting,
     make_predictor,
     model_options,
     positive_int,
@@ -96,7 +99,7 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
             "frame": layout_frame(args.layout, args.frame), "layout": args.layout,
-            "shading": shading_mode_of(args), **source}
+            "shading": shading_mode_of(args), "lights": lights_setting(args.light_set), **source}
 
 
 def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -178,7 +181,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
         # ours, with a file missing (a run stopped half-way): redo it
     obj = read_object(folder)
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
-                        protocol=args.protocol, shading=shading_mode_of(args))
+                        protocol=args.protocol, shading=shading_mode_of(args), lights=args.light_set)
     stage = result.refinement
     albedo = stage.albedo if stage is not None else None  # None unless the stage applied
     with staging_folder(dest) as tmp:
@@ -219,6 +222,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "layout": args.layout,
             "settings": settings,
             "shading": _shading_record(result.shading, stage),
+            "lights": settings["lights"],
             "surface": _surface_summary(surface_record),
             "outputs": written + ["result.json"],
         }
@@ -301,7 +305,7 @@ def _shading_record(mode: str | None, stage: Any) -> dict[str, Any]:
     if stage is None:
         return {"mode": mode or "off", "applied": False, "reason": "shading off"}
     return {"mode": mode, "applied": bool(stage.applied), "reason": stage.reason, "statistics": stage.statistics,
-            "thresholds": dict(THRESHOLDS), "albedo": stage.albedo is not None}
+            "thresholds": dict(getattr(stage, "thresholds", THRESHOLDS)), "albedo": stage.albedo is not None}
 
 
 def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Namespace) -> dict[str, Any]:
@@ -336,7 +340,9 @@ def _surface_summary(record: dict[str, Any] | None) -> dict[str, Any] | None:
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
-    if shading_mode_of(args) == "on" and args.max_images is not None and args.max_images < MIN_IMAGES:
+    args.light_set = lights_of(args)  # read once, before any work
+    few = args.max_images is not None and args.max_images < MIN_IMAGES and args.lights is None  # calibrated: 3
+    if shading_mode_of(args) == "on" and few:
         raise UsageError(f"--shading on / --refine-shading needs at least {MIN_IMAGES} images, got --max-images "
                          f"{args.max_images}")
     layout_frame(args.layout, args.frame)  # a frame the layout's tool cannot read is refused before anything runs
@@ -405,6 +411,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="redo and replace existing OUTPUT/<object>/ folders (default: keep complete ones of the "
                         "same settings, so a rerun resumes)")
     shading_option(p)
+    lights_option(p)
     p.add_argument("--refine-shading", action="store_true",
                    help="the same as --shading on (kept for older scripts)")
     p.add_argument("--frame", choices=("diligent", "opengl", "opencv"), default=None,

@@ -21,9 +21,11 @@ import numpy as np
 from geoprior.eval.metrics import angular_error_map, gt_valid_mask, mean_angular_error
 from geoprior.eval.woodham import woodham
 from geoprior.io.images import IMAGE_EXTENSIONS
+from geoprior.io.lights import LightSet, lights_for_object
 from geoprior.io.objects import PSObject, read_object
 from geoprior.predict import Prediction, Predictor, select_images
 from geoprior.shading import UncalibratedResult, uncalibrated_ps
+from geoprior.shading.calibrated import CalibratedResult, calibrated_ps
 
 __all__ = [
     "ObjectRecord",
@@ -46,6 +48,8 @@ Method = Literal["geounips", "woodham", "vggt-depth", "moge-normal"]
 PRIOR_METHODS = ("vggt-depth", "moge-normal")
 ProtocolChoice = Literal["auto", "mask", "gt_valid"]
 ShadingChoice = Literal["auto", "on", "off"]
+#: Calibrated lights for a run: a file's (:func:`geoprior.io.lights.read_lights`) or each object's own ("object").
+Lights = LightSet | Literal["object"] | None
 
 
 # ----------------------------------------------------------------------------------------------- discovery
@@ -118,7 +122,7 @@ class ObjectResult:
     protocol: str | None
     time_s: float
     prediction: Prediction | None = None
-    refinement: UncalibratedResult | None = None
+    refinement: UncalibratedResult | CalibratedResult | None = None
     shading: str | None = None
 
 
@@ -132,21 +136,35 @@ def _protocol(obj: PSObject, protocol: ProtocolChoice) -> Literal["mask", "gt_va
 
 def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = None, k: int | None = None,
                seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None,
-               shading: ShadingChoice | None = None, refine_shading: bool = False) -> ObjectResult:
+               shading: ShadingChoice | None = None, refine_shading: bool = False,
+               lights: Lights = None) -> ObjectResult:
     """Run ``method`` on ``obj`` with K = ``k`` images (None: all) and score it if the object has GT.
     ``prior``: the :class:`~geoprior.eval.priors.PriorBaseline` of the "vggt-depth" / "moge-normal" methods.
     ``shading`` (GeoUniPS only; None: "auto"): the uncalibrated stage on GeoUniPS's normals
     (:func:`geoprior.shading.uncalibrated_ps`), "auto" where the fit says the images support it, "on" regardless,
-    "off" not at all; ``refine_shading=True`` means "on". ``result.refinement`` says what ran and why."""
+    "off" not at all; ``refine_shading=True`` means "on". ``result.refinement`` says what ran and why.
+    ``lights`` (GeoUniPS and Woodham): calibrated lights, matched to the object's images
+    (:func:`geoprior.io.lights.lights_for_object`); with them the stage is the calibrated one
+    (:func:`geoprior.shading.calibrated.calibrated_ps`) and Woodham uses them instead of the object's files."""
     start = time.perf_counter()
     prediction = refinement = None
     shading = shading_mode(method, shading, refine_shading)
+    if lights is not None:
+        if method not in ("geounips", "woodham"):
+            raise ValueError(f"calibrated lights are used by 'geounips' (the calibrated stage) and 'woodham', not "
+                             f"{method!r}")
+        obj = lights_for_object(obj, lights)
     if method == "geounips":
         if predictor is None:
             raise ValueError("method 'geounips' needs a Predictor")
         prediction = predictor.predict(native_images(obj), obj.mask, seed=seed, max_images=k)
         normals, mask, indices = prediction.normals, prediction.mask, prediction.indices
-        if shading != "off":
+        if shading != "off" and lights is not None:
+            intensities = obj.light_intensities[indices] if obj.light_intensities is not None else None
+            refinement = calibrated_ps(obj.images[indices], mask, normals, obj.light_dirs[indices], intensities,
+                                       mode=shading)
+            normals = refinement.normals
+        elif shading != "off":
             refinement = uncalibrated_ps(obj.images[indices], mask, normals, mode=shading)
             normals = refinement.normals
     elif method == "woodham":
@@ -222,7 +240,7 @@ def k_label(k: int | None) -> str:
 
 def evaluate_object(obj: PSObject, method: Method, *, predictor: Predictor | None = None, k: int | None = None,
                     seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None,
-                    shading: ShadingChoice | None = None) -> ObjectRecord:
+                    shading: ShadingChoice | None = None, lights: Lights = None) -> ObjectRecord:
     """:func:`run_object` reduced to a record; a failure becomes ``record.error`` instead of raising."""
     record = ObjectRecord(obj.name, method, k, seed)
     if k is not None and k > obj.num_images:
@@ -231,7 +249,7 @@ def evaluate_object(obj: PSObject, method: Method, *, predictor: Predictor | Non
         return record
     try:
         result = run_object(obj, method, predictor=predictor, k=k, seed=seed, protocol=protocol, prior=prior,
-                            shading=shading)
+                            shading=shading, lights=lights)
     except Exception as err:  # per-run isolation: the loop goes on, the record says why
         _logger.debug("%s failed", obj.name, exc_info=True)
         record.error = f"{type(err).__name__}: {err}"
@@ -245,7 +263,7 @@ def evaluate_object(obj: PSObject, method: Method, *, predictor: Predictor | Non
 def iter_dataset(root: str | Path | Sequence[Path], method: Method, *, predictor: Predictor | None = None,
                  ks: Iterable[int | None] = (None,), seeds: Iterable[int] = (0,),
                  protocol: ProtocolChoice = "auto", prior: Any = None,
-                 shading: ShadingChoice | None = None) -> Iterator[ObjectRecord]:
+                 shading: ShadingChoice | None = None, lights: Lights = None) -> Iterator[ObjectRecord]:
     """Yield one record per (object, K, seed), objects from :func:`find_objects` (or the given list).
     An object that cannot be read yields failed records for all its runs."""
     objects = find_objects(root) if isinstance(root, (str, Path)) else list(root)
@@ -262,7 +280,7 @@ def iter_dataset(root: str | Path | Sequence[Path], method: Method, *, predictor
         for k in ks:
             for seed in seeds:
                 yield evaluate_object(obj, method, predictor=predictor, k=k, seed=seed, protocol=protocol,
-                                      prior=prior, shading=shading)
+                                      prior=prior, shading=shading, lights=lights)
 
 
 def evaluate_dataset(root: str | Path | Sequence[Path], method: Method, **kwargs: Any) -> list[ObjectRecord]:
