@@ -63,7 +63,7 @@ def test_every_command_is_registered_directly() -> None:
     parser = build_parser()
     commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
     assert set(commands) == {"predict", "eval", "convert", "info", "weights", "integrate", "render", "train",
-                             "ablation", "demo", "report"}
+                             "ablation", "demo", "report", "lights"}
     for name, sub in commands.items():
         func = sub.get_default("func")
         module = sys.modules[func.__module__]

@@ -1,8 +1,8 @@
 """The ``geoprior`` command line: one module per command, each adding its parser with ``register(subparsers)``.
 
-Commands: predict, eval, convert / info / weights, integrate, render, train, ablation, demo, report. Every command
-returns an exit status; user errors (:class:`~geoprior.errors.UsageError`, and the library's checkpoint, file and
-value errors) print ``geoprior <command>: error: ...`` and return 1. This package is the only place with argparse.
+Commands: predict, eval, convert / info / weights, integrate, render, train, ablation, demo, report, lights. Every
+command returns an exit status; user errors (:class:`~geoprior.errors.UsageError`, and the library's checkpoint, file
+and value errors) print ``geoprior <command>: error: ...`` and return 1. This package is the only place with argparse.
 
 ``predict`` and ``eval`` run as one process or as several under ``torchrun`` (or any launcher that sets RANK,
 WORLD_SIZE, LOCAL_RANK, MASTER_ADDR/PORT): rank r takes objects r, r + N, ... on its own device (``cuda:LOCAL_RANK``
@@ -24,7 +24,7 @@ from geoprior.extras import missing_extra
 from geoprior.io.identity import setting_differences
 from geoprior.models.pretrained import DEMO_WEIGHTS, default_checkpoint, load_model
 
-from . import ablation, demo, integrate, predict, render, report, train, weights
+from . import ablation, demo, integrate, lights, predict, render, report, train, weights
 from . import eval as eval_command  # the module eval.py, not the builtin
 
 __all__ = ["CLIError", "DEMO_WEIGHTS", "build_parser", "default_checkpoint", "load_model", "main",
@@ -36,7 +36,7 @@ _logger = logging.getLogger("geoprior.cli")
 CLIError = UsageError
 
 #: The command modules, in the order ``geoprior --help`` lists them.
-COMMANDS = (predict, eval_command, weights, integrate, render, train, ablation, demo, report)
+COMMANDS = (predict, eval_command, weights, integrate, render, train, ablation, demo, report, lights)
 
 
 def build_parser() -> argparse.ArgumentParser:
