@@ -3,10 +3,12 @@ network's normals where the images cannot decide.
 
 Per pixel, albedo x normal b [3] is the weighted least-squares solution of I_k = b . l_k over its values, the
 weights found iteratively (Cauchy weights of the residual, one robust scale over the object): values that are
-saturated, unreadable or in shadow (dark in their image: :func:`geoprior.shading.factor.intensity_matrix`; or
-where the fit puts the light at a grazing angle, an attached shadow) weigh nothing, and values far from the fit
-(highlights above it, cast shadows below) little. The first solve leaves out each pixel's darkest and brightest
-values. Where fewer than 3 values, or lights too close to a plane, remain, the network's normal stays. No GBR
+saturated, unreadable or in shadow (zero, or with ``dark`` > 0 dark in their image:
+:func:`geoprior.shading.factor.intensity_matrix`; or where the fit puts the light at a grazing angle, an attached
+shadow) weigh nothing, and values far from the fit
+(highlights above it, cast shadows below) little. It starts twice, leaving out each pixel's darkest quarter and
+brightest eighth of its values, or its brightest 3/8, and keeps per pixel the run of lower robust cost. Where
+fewer than 3 values, or lights too close to a plane, remain, the network's normal stays. No GBR
 step: the lights fix the frame. Normals are in the DiLiGenT frame (x right, y up, z toward the camera).
 """
 
@@ -81,31 +83,59 @@ def _grey(images: np.ndarray, pixels: np.ndarray, intensities: np.ndarray | None
 
 
 def _trimmed(intensity: np.ndarray, usable: np.ndarray, trim: tuple[float, float]) -> np.ndarray:
-    """``usable`` without each pixel's ``trim[0]`` darkest and ``trim[1]`` brightest shares of its values."""
-    num = intensity.shape[1]
+    """``usable`` without each pixel's ``trim[0]`` darkest and ``trim[1]`` brightest shares of its usable values
+    (all of them where fewer than 3 would remain)."""
     rank = np.argsort(np.argsort(intensity, axis=1), axis=1)
-    low, high = int(trim[0] * num), int(trim[1] * num)
-    kept = usable & (rank >= low) & (rank < num - high)
+    count = np.full((len(intensity), 1), intensity.shape[1])
+    low, high = np.floor(trim[0] * count), np.floor(trim[1] * count)
+    kept = usable & (rank >= low) & (rank < count - high)
     return np.where((kept.sum(axis=1) >= 3)[:, None], kept, usable)
 
 
-def _robust_normals(intensity: np.ndarray, usable: np.ndarray, lights: np.ndarray, *, iterations: int,
-                    spread: float, grazing: float, trim: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Iteratively reweighted least squares per pixel: (b [P, 3], weights [P, K]) from I [P, K], usable [P, K],
-    lights [3, K]. Cauchy weights 1 / (1 + (r / (spread s))^2), s the median absolute residual over the object;
-    values whose fitted shading is below ``grazing`` x |b| weigh nothing (attached shadow)."""
-    weights = _trimmed(intensity, usable, trim).astype(np.float64)
+def _irls(intensity: np.ndarray, usable: np.ndarray, lights: np.ndarray, weights: np.ndarray, *, iterations: int,
+          spread: float, grazing: float, floor: float, min_eigen: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Iteratively reweighted least squares per pixel from the start ``weights`` [P, K]: (b [P, 3], weights,
+    the robust scale s of the last step)."""
+    scale = floor
     for _ in range(iterations):
         b = solve_normals(intensity, weights, lights)
         fit = b @ lights
         residual = intensity - fit
         used = weights > 0
-        scale = float(np.median(np.abs(residual[used]))) if used.any() else 0.0
+        scale = max(float(np.median(np.abs(residual[used]))) if used.any() else 0.0, floor)
         lit = usable & (fit > grazing * np.linalg.norm(b, axis=1, keepdims=True))
-        new = lit / (1.0 + (residual / max(spread * scale, 1e-6)) ** 2)
-        enough = (new > 0.05).sum(axis=1) >= 3
-        weights = np.where(enough[:, None], new, weights)
-    return solve_normals(intensity, weights, lights), weights
+        new = lit / (1.0 + (residual / max(spread * scale, 1e-9)) ** 2)
+        weights = np.where(_well_posed(new, lights, min_eigen)[:, None], new, weights)
+    return solve_normals(intensity, weights, lights), weights, scale
+
+
+def _robust_normals(intensity: np.ndarray, usable: np.ndarray, lights: np.ndarray, *, iterations: int,
+                    spread: float, grazing: float, trims: tuple[tuple[float, float], ...],
+                    min_eigen: float) -> tuple[np.ndarray, np.ndarray]:
+    """Robust albedo x normal per pixel: (b [P, 3], weights [P, K]) from I [P, K], usable [P, K], lights [3, K].
+    Cauchy weights 1 / (1 + (r / (spread s))^2), s the median absolute residual over the object (at least 0.3 % of
+    the bright values: a near-exact fit must not single out a few values); values whose fitted shading is below
+    ``grazing`` x |b| weigh nothing (attached shadow); a pixel keeps its previous weights when the new ones would
+    leave it ill-posed (:func:`_well_posed`). One run from each trimmed start of ``trims``; per pixel the one of
+    lowest Cauchy cost over its usable values is kept (several highlights can mislead one start)."""
+    floor = 0.003 * float(np.percentile(intensity[usable], 99)) if usable.any() else 0.0
+    best_b = best_w = best_cost = None
+    for trim in trims:
+        start = _trimmed(intensity, usable, trim).astype(np.float64)
+        b, weights, scale = _irls(intensity, usable, lights, start, iterations=iterations, spread=spread,
+                                  grazing=grazing, floor=floor, min_eigen=min_eigen)
+        fit = b @ lights
+        lit = usable & (fit > grazing * np.linalg.norm(b, axis=1, keepdims=True))
+        cost = np.where(usable, np.log1p(((intensity - fit) / max(spread * scale, 1e-9)) ** 2), 0.0).sum(axis=1)
+        cost += np.log1p(1.0 / spread**2) * (usable & ~lit).sum(axis=1)  # a value left out costs a unit residual
+        if best_cost is None:
+            best_b, best_w, best_cost = b, weights, cost
+        else:
+            better = cost < best_cost
+            best_b = np.where(better[:, None], b, best_b)
+            best_w = np.where(better[:, None], weights, best_w)
+            best_cost = np.minimum(cost, best_cost)
+    return best_b, best_w
 
 
 def _well_posed(weights: np.ndarray, lights: np.ndarray, min_eigen: float) -> np.ndarray:
@@ -122,7 +152,8 @@ def _well_posed(weights: np.ndarray, lights: np.ndarray, min_eigen: float) -> np
 def calibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, light_dirs: np.ndarray,
                   light_intensities: np.ndarray | None = None, *, mode: Literal["auto", "on"] = "auto",
                   dark: float = 0.0, iterations: int = 6, spread: float = 3.0, grazing: float = 0.15,
-                  trim: tuple[float, float] = (0.25, 0.125), min_eigen: float = 0.003) -> CalibratedResult:
+                  trims: tuple[tuple[float, float], ...] = ((0.25, 0.125), (0.0, 0.375)),
+                  min_eigen: float = 0.003) -> CalibratedResult:
     """Calibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool under ``light_dirs`` [K, 3] (x right, y up, z toward the camera) with per-channel
     ``light_intensities`` [K, 3] ([K] for grey images; None: all 1); ``prior`` [H, W, 3] normals are kept where
@@ -131,7 +162,7 @@ def calibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, light
     mode "on" applies whatever is fitted; "auto" keeps the prior everywhere unless the lights explain the images
     (the clamped Lambertian fit's relative residual within :data:`CALIBRATED_THRESHOLDS`) over most of the object.
     dark: values below this share of their image's 99th percentile are shadow (default: only zeros; the
-    trimmed first solve and the weights find the shadows). spread, grazing, trim, iterations:
+    trimmed first solve and the weights find the shadows). spread, grazing, trims, iterations:
     the robust weights (module docstring). Fewer than :data:`MIN_CALIBRATED_IMAGES` images return the prior with
     the reason; ValueError only for inconsistent shapes, non-positive intensities or an unknown mode.
     """
@@ -164,7 +195,7 @@ def calibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, light
     intensity = _grey(images, valid, intensities)
     usable = matrix.usable
     b, weights = _robust_normals(intensity, usable, directions.T, iterations=iterations, spread=spread,
-                                 grazing=grazing, trim=trim)
+                                 grazing=grazing, trims=trims, min_eigen=min_eigen)
     normals = unit(b)
     fitted = _well_posed(weights, directions.T, min_eigen) & (normals[:, 2] > 0)  # a surface seen faces the camera
     fitted_map = np.zeros((height, width), bool)
