@@ -86,3 +86,27 @@ def test_eval_woodham_with_a_lights_file_and_lights_object(tmp_path: Path, capsy
     status, _, stderr = run_cli(capsys, "eval", tmp_path / "data", "--method", "woodham", "--lights",
                                 tmp_path / "none.lp")
     assert status == 1 and "none.lp: no such lights file" in stderr
+
+
+def test_lights_are_part_of_a_results_identity(tmp_path: Path, capsys) -> None:
+    """A rerun with the same lights file keeps the result; another lights file's contents (same name) or no lights
+    is another result, refused without --overwrite; eval --method geounips --lights object runs the stage too."""
+    objects = tmp_path / "objects"
+    obj = write_sphere_object(objects / "blob", num_images=6)
+    lights = tmp_path / "cal" / "light_directions.txt"
+    lights.parent.mkdir()
+    shutil.copy(obj / "light_directions.txt", lights)
+    out = tmp_path / "out"
+    args = ("predict", objects, "-o", out, "--random-weights", *FAST)
+    assert run_cli(capsys, *args, "--lights", lights)[0] == 0
+    status, stdout, _ = run_cli(capsys, *args, "--lights", lights)
+    assert status == 0 and "complete already, kept" in stdout
+    np.savetxt(lights, np.loadtxt(lights) * [1.0, -1.0, 1.0])  # the same file name, other lights
+    status, _, stderr = run_cli(capsys, *args, "--lights", lights)
+    assert status == 1 and "lights:" in stderr and "--overwrite" in stderr
+    status, _, stderr = run_cli(capsys, *args)
+    assert status == 1 and "lights:" in stderr
+    status, _, stderr = run_cli(capsys, "eval", objects, "--method", "geounips", "--random-weights", *FAST,
+                                "--lights", "object", "--json", tmp_path / "e.json")
+    assert status == 0, stderr
+    assert json.loads((tmp_path / "e.json").read_text())["mean_mae"] < 3.0
