@@ -9,9 +9,11 @@ Sources (the readers follow these, cited at each one):
 
 - RTI ``.lp`` (RTIBuilder, relight): ``cnr-isti-vclab/relight`` ``src/lp.cpp`` ``parseLP``: first line the count
   N, then N lines ``filename x y z`` (whitespace-separated; a direction that is not of zero length). The axes are
-  x right, y up, z toward the viewer: AliceVision reads a ``.lp`` into its OpenCV camera frame as (x, -y, -z)
+  x right, y up, z toward the viewer: relight computes them from its sphere so (``src/sphere.cpp``,
+  ``Sphere::computeDirections``: x = (column - centre) / radius, y = -(row - centre) / radius, "inverted y", z =
+  sqrt(1 - x^2 - y^2) >= 0), and AliceVision reads a ``.lp`` into its OpenCV camera frame as (x, -y, -z)
   (``alicevision/AliceVision`` ``src/aliceVision/photometricStereo/photometricDataIO.cpp``,
-  ``buildLightMatFromLP``), which is our frame as it stands. File names are compared without their folder
+  ``buildLightMatFromLP``); our frame as it stands. File names are compared without their folder
   (RTIBuilder writes full paths) and without case, as AliceVision does (``boost::algorithm::iequals``).
 - AliceVision's lights JSON: ``{"lights": [{"viewId" | "lightId": ..., "type": "directional", "direction":
   [x, y, z], "intensity": [r, g, b]}, ...]}`` as ``writeJSON`` writes it
