@@ -74,6 +74,27 @@ def test_network_kept_where_too_few_lights_reach() -> None:
     assert angles_deg(result.normals[lit], truth[lit]).mean() < 2.0
 
 
+def test_pixels_without_a_prior_normal_are_solved_from_the_images() -> None:
+    """The network may leave mask pixels without a normal (its resized mask): the images still decide them; a
+    pixel with neither stays out of the result's mask."""
+    rng = np.random.default_rng(3)
+    lights = _lights(12, rng)
+    images, mask, truth = _glossy_sphere(lights)
+    prior = truth.copy()
+    prior[20:30, 20:30] = 0.0
+    result = calibrated_ps(images, mask, prior, lights)
+    hole = mask.copy()
+    hole[:20], hole[30:], hole[:, :20], hole[:, 30:] = False, False, False, False
+    assert result.applied and result.mask[hole].all() and result.fitted[hole].all()
+    full = calibrated_ps(images, mask, truth, lights)  # the prior does not enter the solve
+    np.testing.assert_allclose(result.normals[hole], full.normals[hole], atol=1e-6)
+    assert np.median(angles_deg(result.normals[hole], truth[hole])) < 1.0
+    dark = images.copy()
+    dark[:, 20:30, 20:30] = 0  # no light reaches the hole: nothing to decide it
+    unlit = calibrated_ps(dark, mask, prior, lights)
+    assert not unlit.mask[hole].any() and not unlit.normals[hole].any()
+
+
 def test_auto_refuses_lights_that_do_not_explain_the_images() -> None:
     """Lights given in another frame (y and z of OpenCV read as ours) leave most of the images unexplained: auto
     keeps the network and says why; "on" applies regardless. Fewer than 3 images return the prior."""

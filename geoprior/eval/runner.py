@@ -161,9 +161,10 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
         normals, mask, indices = prediction.normals, prediction.mask, prediction.indices
         if shading != "off" and lights is not None:
             intensities = obj.light_intensities[indices] if obj.light_intensities is not None else None
-            refinement = calibrated_ps(obj.images[indices], mask, normals, obj.light_dirs[indices], intensities,
+            solve = obj.mask if obj.mask is not None else mask  # the input's mask: the images decide its pixels
+            refinement = calibrated_ps(obj.images[indices], solve, normals, obj.light_dirs[indices], intensities,
                                        mode=shading)
-            normals = refinement.normals
+            normals, mask = refinement.normals, refinement.mask
         elif shading != "off":
             refinement = uncalibrated_ps(obj.images[indices], mask, normals, mode=shading)
             normals = refinement.normals

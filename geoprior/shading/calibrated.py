@@ -36,7 +36,8 @@ CALIBRATED_THRESHOLDS = {"lambertian_residual": 0.25, "fitted_fraction": 0.5}
 @dataclass(frozen=True)
 class CalibratedResult:
     """normals [H, W, 3] float32 unit on ``mask`` (the prior's unless ``applied``; where applied, the prior's at
-    pixels not ``fitted``); mask [H, W] bool: the input mask where the prior is a finite non-zero normal; albedo
+    pixels not ``fitted``); mask [H, W] bool: the input mask where the prior is a finite non-zero normal, and
+    where applied also where the images decide (``fitted``); albedo
     [H, W, 3] float32 (None unless applied); lights [K, 3] the given directions x grey intensity; fitted [H, W]
     bool: pixels the images decide; applied, reason: whether the stage's normals were kept and why; statistics:
     what the decision read (lambertian_residual, fitted_fraction) and the fit's (inlier_fraction, change_deg from
@@ -157,7 +158,7 @@ def calibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, light
     """Calibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool under ``light_dirs`` [K, 3] (x right, y up, z toward the camera) with per-channel
     ``light_intensities`` [K, 3] ([K] for grey images; None: all 1); ``prior`` [H, W, 3] normals are kept where
-    the images cannot decide (and where the prior is zero or not finite, the pixel is outside ``mask``).
+    the images cannot decide (where the prior is zero or not finite too, the pixel is left out of the result).
 
     mode "on" applies whatever is fitted; "auto" keeps the prior everywhere unless the lights explain the images
     (the clamped Lambertian fit's relative residual within :data:`CALIBRATED_THRESHOLDS`) over most of the object.
@@ -189,25 +190,27 @@ def calibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, light
 
     if num < MIN_CALIBRATED_IMAGES:
         return keep(f"needs at least {MIN_CALIBRATED_IMAGES} images, got {num}")
-    if not valid.any():
-        return keep("no object pixels with a prior normal")
-    matrix = intensity_matrix(images, valid, dark=dark)  # shadows, saturation, unreadable values
-    intensity = _grey(images, valid, intensities)
+    if not mask.any():
+        return keep("no object pixels in the mask")
+    matrix = intensity_matrix(images, mask, dark=dark)  # shadows, saturation, unreadable values
+    intensity = _grey(images, mask, intensities)
     usable = matrix.usable
     b, weights = _robust_normals(intensity, usable, directions.T, iterations=iterations, spread=spread,
                                  grazing=grazing, trims=trims, min_eigen=min_eigen)
     normals = unit(b)
     fitted = _well_posed(weights, directions.T, min_eigen) & (normals[:, 2] > 0)  # a surface seen faces the camera
     fitted_map = np.zeros((height, width), bool)
-    fitted_map[valid] = fitted
+    fitted_map[mask] = fitted
     observed = np.where(usable, intensity, np.nan)
     residual = lambertian_residual(observed[fitted], b[fitted], directions.T) if fitted.any() else float("inf")
-    normals = np.where(fitted[:, None], normals, target[valid])
-    change = np.degrees(np.arccos(np.clip(np.sum(normals * target[valid], axis=1), -1.0, 1.0)))
+    normals = np.where(fitted[:, None], normals, target[mask])
+    compared = fitted & valid[mask]
+    change = np.degrees(np.arccos(np.clip(np.sum(normals * target[mask], axis=1)[compared], -1.0, 1.0)))
     stats: dict[str, Any] = {
         "stage": "calibrated", "images_used": int(matrix.images.sum()), "fitted_fraction": float(fitted.mean()),
         "inlier_fraction": float((weights > 0.5).mean()), "lambertian_residual": residual,
-        "saturated_fraction": matrix.saturated_fraction, "change_deg": float(change.mean()),
+        "saturated_fraction": matrix.saturated_fraction,
+        "change_deg": float(change.mean()) if change.size else 0.0,
     }
     bounds = CALIBRATED_THRESHOLDS
     if mode == "auto" and not residual <= bounds["lambertian_residual"]:
@@ -221,9 +224,11 @@ def calibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, light
               f"applied: calibrated, the fit leaves {residual:.3f} unexplained (<= {bounds['lambertian_residual']}), "
               f"{stats['fitted_fraction']:.2f} of the object fitted")
     out = np.zeros((height, width, 3), np.float32)
-    out[valid] = normals
+    out[mask] = normals
+    solved = valid | fitted_map  # the prior's pixels, and those the images decide where the prior has none
     shaded = images if intensities is None else images / (intensities[:, None, None, :] if images.ndim == 4
                                                           else intensities[:, None, None])
     albedo = np.zeros((height, width, 3), np.float32)
-    albedo[valid] = _albedo(shaded, valid, normals, directions.T, (weights > 0.5) & fitted[:, None])
-    return CalibratedResult(out, valid, albedo, lights_out, fitted_map, True, reason, stats)
+    albedo[mask] = _albedo(shaded, mask, normals, directions.T, (weights > 0.5) & fitted[:, None])
+    albedo[~solved] = 0.0
+    return CalibratedResult(out, solved, albedo, lights_out, fitted_map, True, reason, stats)
