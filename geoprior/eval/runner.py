@@ -154,6 +154,9 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
             raise ValueError(f"calibrated lights are used by 'geounips' (the calibrated stage) and 'woodham', not "
                              f"{method!r}")
         obj = lights_for_object(obj, lights)
+        if method == "geounips" and shading == "off":
+            _logger.warning("%s: lights given but shading 'off': the network's normals alone, the lights unused",
+                            obj.name)
     if method == "geounips":
         if predictor is None:
             raise ValueError("method 'geounips' needs a Predictor")
