@@ -229,6 +229,9 @@ def lights_of(args: argparse.Namespace) -> LightSet | str | None:
         raise UsageError(f"--lights {value}: {err}") from None
 
 
-def lights_setting(lights: LightSet | str | None) -> dict[str, Any] | str | None:
-    """What a result made with ``lights`` depends on (its identity): "object", or the files' format and hashes."""
-    return lights.identity() if isinstance(lights, LightSet) else lights
+def lights_setting(lights: LightSet | str | None) -> dict[str, Any]:
+    """The settings key of a result made with ``lights`` (its identity): ``{"lights": "object"}`` or the files'
+    format and content hashes; none without lights, so results made without them keep their identity."""
+    if lights is None:
+        return {}
+    return {"lights": lights.identity() if isinstance(lights, LightSet) else lights}

@@ -83,7 +83,7 @@ _PRIOR_METHODS = ("vggt-depth", "moge-normal")
 def _eval_settings(args: argparse.Namespace, predictor: Predictor | None, source: dict[str, Any]) -> dict[str, Any]:
     """What an object's eval records depend on, stored with them in ``--records``."""
     settings: dict[str, Any] = {"method": args.method, "k": args.k, "seeds": args.seed, "protocol": args.protocol,
-                                "shading": shading_mode_of(args), "lights": lights_setting(args.light_set)}
+                                "shading": shading_mode_of(args), **lights_setting(args.light_set)}
     if predictor is not None:
         settings.update(max_res=predictor.max_res, tile_size=predictor.tile_size, dtype=args.dtype,
                         precision=predictor.precision.name, scalable=predictor.scalable,

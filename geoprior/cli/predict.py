@@ -99,7 +99,7 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
             "frame": layout_frame(args.layout, args.frame), "layout": args.layout,
-            "shading": shading_mode_of(args), "lights": lights_setting(args.light_set), **source}
+            "shading": shading_mode_of(args), **lights_setting(args.light_set), **source}
 
 
 def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -222,7 +222,7 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             "layout": args.layout,
             "settings": settings,
             "shading": _shading_record(result.shading, stage),
-            "lights": settings["lights"],
+            "lights": settings.get("lights"),
             "surface": _surface_summary(surface_record),
             "outputs": written + ["result.json"],
         }
