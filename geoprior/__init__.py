@@ -19,7 +19,7 @@ from .predict import Predictor
 
 _moved.install()  # old import paths of moved modules keep working, with a warning (see _moved.MOVED)
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "GeoUniPS", "Predictor", "GeometryBranch", "LightBranch", "PixelDecoder", "FeatureBranch", "TokenBackbone",

@@ -1,9 +1,16 @@
-"""Old import paths of modules that moved in the 0.2 layout (docs/architecture.md), kept for one release.
+"""Every old path of geoprior 0.1, kept through 0.2 with a FutureWarning and removed in 0.3 (CHANGELOG.md).
 
-``import geoprior.context`` still works: it warns (FutureWarning, so users see it) and gives the module at its new
-path, the same object (``geoprior.context is geoprior.decoder.context``), so monkeypatching either name patches both.
-:data:`MOVED` is the whole table; :func:`install` puts the finder on :data:`sys.meta_path` once (``geoprior``'s
-``__init__`` calls it). Bottom layer: nothing here imports the rest of the package.
+The one deprecation mechanism of the package, for the three kinds of old path:
+
+- a module that moved (:data:`MOVED`): ``import geoprior.context`` warns and gives the module at its new path, the
+  same object (``geoprior.context is geoprior.decoder.context``), so monkeypatching either name patches both; a
+  module that was split gathers the public names of its parts;
+- a module that ran as a script (:data:`SCRIPTS`): ``python -m geoprior.train.ablation ...`` runs the command line;
+- a name that moved out of a module (:data:`MOVED_NAMES`): ``from geoprior.checkpoint import filter_vggt_1b`` warns
+  and gives the object from its new module, through the old module's ``__getattr__ = moved_names(__name__)``.
+
+:func:`install` puts the finder on :data:`sys.meta_path` once (``geoprior``'s ``__init__`` calls it). Bottom layer:
+nothing here imports the rest of the package (the new paths are looked up by name, when an old one is used).
 """
 from __future__ import annotations
 
@@ -13,9 +20,14 @@ import importlib.machinery
 import importlib.util
 import sys
 import warnings
+from collections.abc import Callable
 from types import CodeType, ModuleType
+from typing import Any
 
-__all__ = ["MOVED", "SCRIPTS", "install"]
+__all__ = ["MOVED", "MOVED_NAMES", "REMOVED_IN", "SCRIPTS", "install", "moved_names"]
+
+#: The release that removes every old path of this module's tables.
+REMOVED_IN = "0.3.0"
 
 #: old dotted path -> new dotted path (the same module object), or several paths whose public names the old path
 #: gathers (a module of its own: a module that was split)
@@ -37,14 +49,52 @@ MOVED: dict[str, str | tuple[str, ...]] = {
     "geoprior.baselines.vggt_depth.camera": "geoprior.baselines.vggt_depth.camera_head",
     "geoprior.train.loop": ("geoprior.train.settings", "geoprior.train.model_setup", "geoprior.train.ps",
                             "geoprior.train.engine"),
+    "geoprior.train.ablation": "geoprior.train.table4",
 }
 
 
-#: old command modules that ran as scripts (``python -m geoprior.render.cli render OUT ...``): they still do, as the
-#: ``geoprior`` command line given the same arguments.
-SCRIPTS = ("geoprior.render.cli", "geoprior.train.cli")
+#: old modules that ran as scripts -> the command their ``python -m`` runs now: ``python -m geoprior.render.cli render
+#: OUT ...`` is ``geoprior render OUT ...``, ``python -m geoprior.train.ablation ...`` is ``geoprior ablation ...``.
+SCRIPTS: dict[str, tuple[str, ...]] = {"geoprior.render.cli": (), "geoprior.train.cli": (),
+                                       "geoprior.train.ablation": ("ablation",)}
 
-_SCRIPT = "import sys\nfrom geoprior.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+_SCRIPT = "import sys\nfrom geoprior.cli import main\nsys.exit(main([*{prefix!r}, *sys.argv[1:]]))\n"
+
+#: module -> {old name in it: the module that holds the name now}
+MOVED_NAMES: dict[str, dict[str, str]] = {
+    "geoprior.checkpoint": {  # key filters moved to the modules owning the keys (timm's checkpoint_filter_fn)
+        "filter_geounips_official": "geoprior.models.sidecar",
+        "filter_vggt_1b": "geoprior.branches.aggregator",
+        "read_moge_file": "geoprior.branches.moge",
+        "moge_file_version": "geoprior.branches.moge",
+        "moge_encoder_config": "geoprior.branches.moge",
+        "filter_moge_backbone": "geoprior.branches.moge",
+    },
+    "geoprior.cli": {  # library functions the command line used to hold
+        "DEMO_WEIGHTS": "geoprior.models.pretrained",
+        "default_checkpoint": "geoprior.models.pretrained",
+        "load_model": "geoprior.models.pretrained",
+        "setting_differences": "geoprior.io.identity",
+    },
+}
+
+
+def _warn(old: str, new: str) -> None:
+    warnings.warn(f"{old} has moved to {new}; the old path is removed in geoprior {REMOVED_IN} (CHANGELOG.md)",
+                  FutureWarning, stacklevel=3)
+
+
+def moved_names(module: str) -> Callable[[str], Any]:
+    """A module ``__getattr__`` giving the names :data:`MOVED_NAMES` lists for ``module``, with the warning."""
+    table = MOVED_NAMES[module]
+
+    def __getattr__(name: str) -> Any:
+        if name not in table:
+            raise AttributeError(f"module {module!r} has no attribute {name!r}")
+        _warn(f"{module}.{name}", f"{table[name]}.{name}")
+        return getattr(importlib.import_module(table[name]), name)
+
+    return __getattr__
 
 
 class _MovedFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
@@ -61,8 +111,7 @@ class _MovedFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> ModuleType:
         new = MOVED[spec.name]
         where = new if isinstance(new, str) else " and ".join(new)
-        warnings.warn(f"{spec.name} has moved to {where}; the old path goes in the next release", FutureWarning,
-                      stacklevel=2)
+        _warn(spec.name, where)
         if isinstance(new, str):
             module = importlib.import_module(new)
             self._specs[module.__name__] = module.__spec__
@@ -76,7 +125,9 @@ class _MovedFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
     def get_code(self, fullname: str) -> CodeType | None:
         """What ``python -m OLD_NAME`` runs: the command line, for the old command modules of :data:`SCRIPTS`."""
-        return compile(_SCRIPT, fullname, "exec") if fullname in SCRIPTS else None
+        if fullname not in SCRIPTS:
+            return None
+        return compile(_SCRIPT.format(prefix=SCRIPTS[fullname]), fullname, "exec")
 
     def exec_module(self, module: ModuleType) -> None:
         """Nothing to run (the module was imported at its new path); the import system has just set the module's

@@ -11,19 +11,11 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from geoprior._moved import moved_names
+
 __all__ = ["CheckpointError", "read_state_dict", "state_dict_from", "strip_prefix", "check_state_dict", "load_strict",
            "assign_state_dict", "parameters_on_meta", "save_safetensors"]
 
-#: Key filters that moved to the modules owning the keys (timm's ``checkpoint_filter_fn`` pattern): name -> module.
-#: The old ``from geoprior.checkpoint import NAME`` still works for one release, with a FutureWarning.
-MOVED_FILTERS = {
-    "filter_geounips_official": "geoprior.models.sidecar",
-    "filter_vggt_1b": "geoprior.branches.aggregator",
-    "read_moge_file": "geoprior.branches.moge",
-    "moge_file_version": "geoprior.branches.moge",
-    "moge_encoder_config": "geoprior.branches.moge",
-    "filter_moge_backbone": "geoprior.branches.moge",
-}
 
 _SHOW = 12
 _logger = logging.getLogger(__name__)
@@ -245,13 +237,5 @@ def save_safetensors(module_or_state: nn.Module | Mapping[str, Tensor], path: st
     return atomic_write(path, lambda tmp: save_file(tensors, str(tmp)), overwrite=overwrite)
 
 
-def __getattr__(name: str):
-    """The moved key filters of :data:`MOVED_FILTERS`, at their old names (deprecated)."""
-    if name not in MOVED_FILTERS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import importlib
-    import warnings
-
-    warnings.warn(f"geoprior.checkpoint.{name} has moved to {MOVED_FILTERS[name]}.{name}; the old path goes in the "
-                  "next release", FutureWarning, stacklevel=2)
-    return getattr(importlib.import_module(MOVED_FILTERS[name]), name)  # a deprecated alias, not a dependency
+#: The key filters that moved to the modules owning the keys, at their old names here (deprecated: geoprior._moved).
+__getattr__ = moved_names(__name__)

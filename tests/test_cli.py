@@ -19,7 +19,7 @@ import pytest
 import torch
 from helpers import FAST, run_cli, save_micro_checkpoint, sphere_normals, write_sphere_object
 
-from geoprior.cli import build_parser, default_checkpoint
+from geoprior.cli import build_parser
 from geoprior.config import InferenceDefaults
 from geoprior.eval.runner import (
     evaluate_dataset,
@@ -29,6 +29,7 @@ from geoprior.eval.runner import (
 )
 from geoprior.io.images import read_normal_map
 from geoprior.models import GeoUniPS
+from geoprior.models.pretrained import default_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -37,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_parser_has_the_commands_and_the_shipped_demo_model_loads() -> None:
-    from geoprior.cli import load_model
+    from geoprior.models.pretrained import load_model
 
     parser = build_parser()
     commands = next(a.choices for a in parser._actions if isinstance(a, argparse._SubParsersAction))

@@ -16,7 +16,7 @@ from helpers import FAST, run_cli, write_sphere_object
 
 import geoprior.cli.eval
 import geoprior.cli.predict as cli
-from geoprior.cli import setting_differences
+from geoprior.io.identity import setting_differences
 
 RANDOM = ["--random-weights", *FAST]
 

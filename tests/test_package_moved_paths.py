@@ -1,4 +1,4 @@
-"""Old import paths of moved modules (docs/architecture.md, "Old import paths") still work for one release."""
+"""Old paths (docs/architecture.md, "Old import paths"; CHANGELOG.md) still work through 0.2, by one mechanism."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from geoprior._moved import MOVED
+from geoprior._moved import MOVED, MOVED_NAMES, REMOVED_IN
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,6 +35,23 @@ def test_the_new_paths_import_without_warnings() -> None:
         warnings.simplefilter("error", FutureWarning)
         for new in {n for value in MOVED.values() for n in ((value,) if isinstance(value, str) else value)}:
             importlib.import_module(new)
+
+
+@pytest.mark.parametrize("module,name", sorted((m, n) for m, names in MOVED_NAMES.items() for n in names))
+def test_an_old_name_warns_and_gives_the_object_at_its_new_home(module: str, name: str) -> None:
+    with pytest.warns(FutureWarning, match=f"{module}.{name} has moved to .*removed in geoprior {REMOVED_IN}"):
+        old = getattr(importlib.import_module(module), name)
+    assert old is getattr(importlib.import_module(MOVED_NAMES[module][name]), name)
+
+
+def test_every_old_path_is_in_the_changelog() -> None:
+    """Issue 35: one list of what goes in which release; the tables and CHANGELOG.md agree."""
+    changelog = (REPO / "CHANGELOG.md").read_text()
+    import geoprior
+
+    assert f"## {geoprior.__version__}" in changelog and f"removed in {REMOVED_IN}" in changelog
+    olds = [*MOVED, *(f"{m}.{n}" for m, names in MOVED_NAMES.items() for n in names)]
+    assert [old for old in olds if f"`{old}`" not in changelog] == []
 
 
 def test_moved_key_filters_keep_their_old_names() -> None:

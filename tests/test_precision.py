@@ -6,7 +6,8 @@ import torch
 
 import geoprior.precision as precision_module
 from geoprior import GeoUniPS
-from geoprior.cli import DEMO_WEIGHTS, build_parser
+from geoprior.cli import build_parser
+from geoprior.models.pretrained import DEMO_WEIGHTS
 from geoprior.precision import PrecisionPolicy, default_precision, resolve_precision
 from geoprior.predict import Predictor
 from geoprior.render.blob import render_blob

@@ -408,7 +408,7 @@ def test_prediction_reports_the_seed_that_drew_the_indices(micro: GeoUniPS) -> N
 
 
 def test_predictor_defaults_come_from_the_model() -> None:
-    from geoprior.cli import default_checkpoint
+    from geoprior.models.pretrained import default_checkpoint
 
     model = GeoUniPS.from_pretrained(default_checkpoint())  # config="auto" + sidecar, as the CLI
     assert model.preset == "demo"

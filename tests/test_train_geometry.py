@@ -16,8 +16,8 @@ from geoprior.checkpoint import read_state_dict
 from geoprior.cli.train import config_from_args, register
 from geoprior.models import GeoUniPS
 from geoprior.train import GeometryPretrainer, TrainConfig, get_task, list_tasks, train
-from geoprior.train.ablation import evaluate_runs, format_table, load_run
 from geoprior.train.geometry_task import affine_invariant_depth_loss, backbone_state
+from geoprior.train.table4 import evaluate_runs, format_table, load_run
 
 
 def geometry_config(data: Path, out: Path, **overrides) -> TrainConfig:
@@ -290,7 +290,7 @@ def test_geometry_task_trains_under_ddp(data_root: Path, tmp_path: Path) -> None
 
 def test_ablation_scores_a_soft_mask_only_where_the_gt_exists() -> None:
     from geoprior.io.objects import PSObject
-    from geoprior.train.ablation import _object_with_gt_mask
+    from geoprior.train.table4 import _object_with_gt_mask
 
     gt = np.zeros((8, 8, 3), np.float32)
     gt[2:6, 2:6, 2] = 1.0  # the object: GT normals on a 4 x 4 square

@@ -229,7 +229,7 @@ def test_continuing_a_finished_run_keeps_its_weights_and_records_the_new_setting
     import shutil
 
     from geoprior.train import engine
-    from geoprior.train.ablation import load_run
+    from geoprior.train.table4 import load_run
 
     run = tmp_path / "copy"
     shutil.copytree(finished_run.run_dir, run)

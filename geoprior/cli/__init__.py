@@ -19,17 +19,18 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 
+from geoprior._moved import moved_names
 from geoprior.checkpoint import CheckpointError
 from geoprior.errors import UsageError
 from geoprior.extras import missing_extra
-from geoprior.io.identity import setting_differences
-from geoprior.models.pretrained import DEMO_WEIGHTS, default_checkpoint, load_model
 
 from . import ablation, check, demo, integrate, lights, predict, render, report, train, weights
 from . import eval as eval_command  # the module eval.py, not the builtin
 
-__all__ = ["CLIError", "DEMO_WEIGHTS", "build_parser", "default_checkpoint", "load_model", "main",
-           "setting_differences"]
+__all__ = ["CLIError", "build_parser", "main"]
+
+#: Library functions this package used to re-export, at their old names (deprecated: geoprior._moved).
+__getattr__ = moved_names(__name__)
 
 _logger = logging.getLogger("geoprior.cli")
 

@@ -1,8 +1,8 @@
-"""``geoprior ablation`` (also ``python -m geoprior.train.ablation``): the Table-4 evaluation of trained runs.
+"""``geoprior ablation``: the Table-4 evaluation of trained runs (``python -m geoprior.train.ablation``, deprecated).
 
 Mean angular error at several K per run (a finished run, the last checkpoint of an unfinished one, shipped weights
 with their sidecar, or ``woodham`` for calibrated least squares) on held-out scene folders
-(:mod:`geoprior.train.ablation`); writes PREFIX.md and PREFIX.json.
+(:mod:`geoprior.train.table4`); writes PREFIX.md and PREFIX.json.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from geoprior.errors import UsageError
-from geoprior.train.ablation import WOODHAM, evaluate_runs, format_table
+from geoprior.train.table4 import WOODHAM, evaluate_runs, format_table
 
 __all__ = ["add_arguments", "register", "run"]
 

@@ -1,6 +1,6 @@
 """Table 4 in miniature: mean angular error of trained runs at several K on held-out scene folders.
 
-``python -m geoprior.train.ablation --test DIR [--test DIR ...] --run LABEL=RUN_DIR [--run ...] --k 1,2,4,8,16
+``geoprior ablation --test DIR [--test DIR ...] --run LABEL=RUN_DIR [--run ...] --k 1,2,4,8,16
 --out PREFIX`` writes ``PREFIX.md`` (a Markdown table: one row per run, one column per K, plus the rows of each
 test folder) and ``PREFIX.json``. A run is read from ``RUN_DIR/model.safetensors`` when it has finished, else from
 ``RUN_DIR/checkpoints/last.pt`` (its row then says at which step), so a table can be made while runs continue.
@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -157,9 +156,3 @@ def format_table(result: dict[str, Any]) -> str:
                 lines.append(row(f"{label} on {Path(test).name}", run["by_test"][test], ""))
     counts = ", ".join(f"{Path(t).name}: {n}" for t, n in result["tests"].items())
     return "\n".join(lines) + f"\n\nHeld-out scenes: {counts}. Mean angular error in degrees.\n"
-
-
-if __name__ == "__main__":  # the older entry point, kept: it runs the command ``geoprior ablation``
-    from geoprior.cli import main
-
-    sys.exit(main(["ablation", *sys.argv[1:]]))
