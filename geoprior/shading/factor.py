@@ -27,12 +27,14 @@ def unit(x: np.ndarray) -> np.ndarray:
 class IntensityMatrix:
     """intensity [P, K] grey values of the P selected pixels (float64, the stack's 99th lit percentile = 1),
     usable [P, K] bool: lit, finite and not saturated; images [K] bool: images with enough usable values;
-    saturated_fraction: share of values left out as saturated."""
+    saturated_fraction: share of values left out as saturated; readable [P, K] bool: finite and not saturated
+    (None: as usable), so dark values are readable but not usable."""
 
     intensity: np.ndarray
     usable: np.ndarray
     images: np.ndarray
     saturated_fraction: float
+    readable: np.ndarray | None = None
 
 
 def _saturation_level(images: np.ndarray) -> float:
@@ -70,7 +72,7 @@ def intensity_matrix(images: np.ndarray, pixels: np.ndarray, *, dark: float = 0.
     intensity = grey / scale if scale > 0 else grey
     used_images = usable.mean(axis=0) >= min_lit_fraction if grey.shape[0] else np.zeros(grey.shape[1], bool)
     return IntensityMatrix(intensity, usable & used_images, used_images, float(clipped.mean()) if clipped.size
-                           else 0.0)
+                           else 0.0, finite & ~clipped)
 
 
 def _outer(x: np.ndarray) -> np.ndarray:

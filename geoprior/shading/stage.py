@@ -14,17 +14,100 @@ from typing import Any, Literal
 
 import numpy as np
 
+from geoprior.shading.ambient import AmbientFit, ambient_fit, remove_ambient
 from geoprior.shading.decide import Decision, decide, lambertian_residual, light_statistics
-from geoprior.shading.factor import factorise, intensity_matrix, unit
+from geoprior.shading.factor import Factorisation, IntensityMatrix, factorise, intensity_matrix, unit
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.shading.ldr import ldr_depth_scale
 
-__all__ = ["MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
+__all__ = ["AMBIENT_GAP_RATIO", "AMBIENT_SHARE", "MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
 
 #: Fewer images than this leave too few lit, highlight-free observations per pixel for a reliable fit.
 MIN_IMAGES = 6
 #: Fewer fitted object pixels than this cannot fix the 3 x 3 ambiguity.
 MIN_PIXELS = 64
+#: rank "auto" tries the ambient model (rank 4) when the ambient part it finds is at least this share of the
+#: images' brightness (mean over the images; 0.16-0.27 on DiLiGenT's dark-room captures, where the ambient is
+#: an interreflection or the fit's trade of ambient against the normals' z; 0.57-0.66 on ball and cat with as
+#: much ambient as direct light added), and keeps it when its integrability gap is at least
+#: AMBIENT_GAP_RATIO x rank 3's (benchmarks/ambient_real.py; set there, docs/demo_model.md).
+AMBIENT_SHARE = 0.35
+AMBIENT_GAP_RATIO = 0.8
+
+
+def _choose_rank(rank: str | int, fit: AmbientFit | None, solved: dict[int, _Resolved]) -> tuple[int, str]:
+    """(3 or 4, why) from the requested ``rank``, the ambient fit and the stage resolved at each rank tried."""
+    share = float(np.mean(fit.share)) if fit is not None else float("nan")
+    if rank in (3, 4):
+        return int(rank), f"rank {rank}: asked for; ambient share {share:.3f}"
+    if 4 not in solved:
+        return 3, f"rank 3: ambient share {share:.3f} < {AMBIENT_SHARE}"
+    gap3, gap4 = (solved[r].stats.get("integrability_gap", 0.0) for r in (3, 4))
+    if gap4 >= AMBIENT_GAP_RATIO * gap3:
+        return 4, (f"rank 4: ambient share {share:.3f} >= {AMBIENT_SHARE}, integrability gap with the ambient "
+                   f"removed {gap4:.2f} >= {AMBIENT_GAP_RATIO} x rank 3's {gap3:.2f}")
+    return 3, (f"rank 3: ambient share {share:.3f} >= {AMBIENT_SHARE}, but the integrability gap with the ambient "
+               f"removed {gap4:.2f} < {AMBIENT_GAP_RATIO} x rank 3's {gap3:.2f}")
+
+
+@dataclass(frozen=True)
+class _Resolved:
+    """The stage at one rank, up to the decision: the fit, its statistics, the resolved pseudo-normals b [P, 3]
+    and lights [3, K] and normals [P, 3] (None when it stopped early, with ``reason``)."""
+
+    fit: Factorisation
+    fitted: np.ndarray
+    fitted_map: np.ndarray
+    stats: dict[str, Any]
+    reason: str | None = None
+    b: np.ndarray | None = None
+    lights: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+
+def _resolve(matrix: IntensityMatrix, fit: Factorisation, target: np.ndarray, valid: np.ndarray, depth_scale: str,
+             max_highlight_error_deg: float) -> _Resolved:
+    """Integrability to GBR and its resolution (prior, then highlights or diffuse maxima) of the factorisation
+    ``fit`` of ``matrix`` over the ``valid`` [H, W] pixels (``target`` [P, 3] their prior normals)."""
+    height, width = valid.shape
+    fitted = fit.inliers.sum(axis=1) >= 3
+    fitted_map = np.zeros((height, width), bool)
+    fitted_map[valid] = fitted
+    stats: dict[str, Any] = {"images_used": int(fit.images.sum()), "inlier_fraction": float(fit.inliers.mean()),
+                             "explained": fit.explained, "saturated_fraction": matrix.saturated_fraction}
+    if fitted.sum() < MIN_PIXELS or fit.images.sum() < MIN_IMAGES:
+        return _Resolved(fit, fitted, fitted_map, stats, f"too little to fit: {int(fitted.sum())} pixels with 3+ "
+                         f"inlier values, {int(fit.images.sum())} images consistent with one distant light")
+    grid = np.zeros((height, width, 3))
+    grid[fitted_map] = fit.b[fitted]
+    integrability = integrable_frame(grid, fitted_map)
+    stats.update(integrability_gap=integrability.gap, integrability_residual=integrability.residual)
+    if integrability.frame is None:
+        return _Resolved(fit, fitted, fitted_map, stats,
+                         "no integrable frame: the fitted pseudo-normals are degenerate")
+    b = fit.b @ integrability.frame
+    lights = np.linalg.solve(integrability.frame, fit.lights)
+    gbr = gbr_from_prior(b[fitted], target[fitted])
+    b, lights = b @ gbr, np.linalg.solve(gbr, lights)
+    resolve, highlight_error, source = np.eye(3), None, "prior"
+    if depth_scale == "highlights":
+        resolve, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                 lights[:, fit.images], max_highlight_error_deg)
+        source = "highlights" if highlight_error is not None and highlight_error <= max_highlight_error_deg else ""
+        diffuse = None if source else ldr_depth_scale(b[fitted], lights[:, fit.images])
+        if diffuse is not None:
+            resolve, source = gbr_matrix(0.0, 0.0, 1.0 / diffuse), "diffuse maxima"
+        b, lights, gbr = b @ resolve, np.linalg.solve(resolve, lights), gbr @ resolve
+    scale = float(1.0 / resolve[2, 2])
+    normals = np.where(fitted[:, None], unit(b), target)
+    change = np.degrees(np.arccos(np.clip(np.sum(normals * target, axis=1), -1.0, 1.0)))
+    mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
+    stats.update(gbr=[mu, nu, lam], depth_scale=scale, depth_scale_from=source or "prior",
+                 highlight_error_deg=highlight_error,
+                 change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]),
+                 lambertian_residual=lambertian_residual(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                         lights[:, fit.images]))
+    return _Resolved(fit, fitted, fitted_map, stats, None, b, lights, normals)
 
 
 @dataclass(frozen=True)
@@ -78,12 +161,13 @@ def _check(images: np.ndarray, mask: np.ndarray, prior: np.ndarray) -> None:
 
 
 def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights: np.ndarray,
-            inliers: np.ndarray) -> np.ndarray:
-    """Per-channel least-squares albedo [P, C] of unit ``normals`` [P, 3] under ``lights`` [3, K], inliers only."""
+            inliers: np.ndarray, ambient: np.ndarray) -> np.ndarray:
+    """Per-channel least-squares albedo [P, C] of unit ``normals`` [P, 3] under ``lights`` [3, K] and the
+    ``ambient`` [K] (in the lights' units), inliers only."""
     values = images[:, pixels].astype(np.float64)  # [K, P, C] or [K, P]
     values = np.where(np.isfinite(values), values, 0.0)
     values = values[..., None] if values.ndim == 2 else values
-    shading = np.clip(normals @ lights, 0, None) * inliers  # [P, K]
+    shading = (np.clip(normals @ lights, 0, None) + ambient[None]) * inliers  # [P, K]
     top = np.einsum("pk,kpc->pc", shading, values)
     bottom = np.sum(shading**2, axis=1, keepdims=True)
     albedo = np.divide(top, bottom, out=np.zeros_like(top), where=bottom > 0)
@@ -94,7 +178,8 @@ def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights:
 
 def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
                     mode: Literal["auto", "on"] = "auto", depth_scale: Literal["prior", "highlights"] = "highlights",
-                    max_highlight_error_deg: float = 3.0, dark: float = 0.02) -> UncalibratedResult:
+                    max_highlight_error_deg: float = 3.0, dark: float = 0.02,
+                    rank: Literal["auto", 3, 4] = "auto") -> UncalibratedResult:
     """Uncalibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
 
@@ -104,14 +189,17 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     reason; ValueError only for inconsistent shapes or an unknown mode. dark: values below this share of their
     image's 99th percentile count as shadow. depth_scale "highlights": the highlights set the whole GBR map when
     they agree with it within ``max_highlight_error_deg``, else the diffuse maxima set the depth scale; "prior":
-    the prior's GBR is kept.
+    the prior's GBR is kept. rank 3: one distant light per image; 4: plus an ambient light (albedo x ambient_k
+    added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4 when the ambient part is at
+    least :data:`AMBIENT_SHARE` of the images and the rank-4 fit explains them better
+    (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"`` [K], ``"ambient"`` [K] in the lights' units).
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
     prior = np.asarray(prior, dtype=np.float64)
     _check(images, mask, prior)
-    if mode not in ("auto", "on") or depth_scale not in ("prior", "highlights"):
-        raise ValueError(f"mode must be 'auto' or 'on' and depth_scale 'prior' or 'highlights', got {mode!r}, "
-                         f"{depth_scale!r}")
+    if mode not in ("auto", "on") or depth_scale not in ("prior", "highlights") or rank not in ("auto", 3, 4):
+        raise ValueError(f"mode must be 'auto' or 'on', depth_scale 'prior' or 'highlights' and rank 'auto', 3 or 4, "
+                         f"got {mode!r}, {depth_scale!r}, {rank!r}")
     num, height, width = images.shape[:3]
     valid = mask & np.isfinite(prior).all(axis=-1) & (np.linalg.norm(np.nan_to_num(prior), axis=-1) > 0)
     target = np.zeros((height, width, 3))
@@ -132,49 +220,33 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         return keep(f"only {int(matrix.images.sum())} of {num} images have enough lit, unsaturated values "
                     f"(needs {MIN_IMAGES})", {"saturated_fraction": matrix.saturated_fraction})
     fit = factorise(matrix, target[valid])
-    fitted = fit.inliers.sum(axis=1) >= 3
-    fitted_map = np.zeros((height, width), bool)
-    fitted_map[valid] = fitted
-    stats: dict[str, Any] = {"images_used": int(fit.images.sum()), "inlier_fraction": float(fit.inliers.mean()),
-                             "explained": fit.explained, "saturated_fraction": matrix.saturated_fraction}
-    if fitted.sum() < MIN_PIXELS or fit.images.sum() < MIN_IMAGES:
-        return keep(f"too little to fit: {int(fitted.sum())} pixels with 3+ inlier values, "
-                    f"{int(fit.images.sum())} images consistent with one distant light", stats, fitted_map)
-    grid = np.zeros((height, width, 3))
-    grid[fitted_map] = fit.b[fitted]
-    integrability = integrable_frame(grid, fitted_map)
-    stats.update(integrability_gap=integrability.gap, integrability_residual=integrability.residual)
-    if integrability.frame is None:
-        return keep("no integrable frame: the fitted pseudo-normals are degenerate", stats, fitted_map)
-    b = fit.b @ integrability.frame
-    lights = np.linalg.solve(integrability.frame, fit.lights)
-    gbr = gbr_from_prior(b[fitted], target[valid][fitted])
-    b, lights = b @ gbr, np.linalg.solve(gbr, lights)
-    resolve, highlight_error, source = np.eye(3), None, "prior"
-    if depth_scale == "highlights":
-        resolve, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
-                                                 lights[:, fit.images], max_highlight_error_deg)
-        source = "highlights" if highlight_error is not None and highlight_error <= max_highlight_error_deg else ""
-        diffuse = None if source else ldr_depth_scale(b[fitted], lights[:, fit.images])
-        if diffuse is not None:
-            resolve, source = gbr_matrix(0.0, 0.0, 1.0 / diffuse), "diffuse maxima"
-        b, lights, gbr = b @ resolve, np.linalg.solve(resolve, lights), gbr @ resolve
-    scale = float(1.0 / resolve[2, 2])
-    normals = np.where(fitted[:, None], unit(b), target[valid])
-    change = np.degrees(np.arccos(np.clip(np.sum(normals * target[valid], axis=1), -1.0, 1.0)))
-    mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
-    stats.update(gbr=[mu, nu, lam], depth_scale=scale, depth_scale_from=source or "prior",
-                 highlight_error_deg=highlight_error,
-                 change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]),
-                 lambertian_residual=lambertian_residual(matrix.intensity[fitted][:, fit.images], b[fitted],
-                                                         lights[:, fit.images]))
+    ambient = ambient_fit(matrix, target[valid], fit.b @ fit.lights) if rank != 3 else None
+    solved = {3: _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)} if rank != 4 else {}
+    wanted = rank == 4 or (rank == "auto" and ambient is not None and float(np.mean(ambient.share)) >= AMBIENT_SHARE)
+    if ambient is not None and wanted:
+        removed = remove_ambient(matrix, ambient, dark=dark)
+        solved[4] = _resolve(removed, factorise(removed, target[valid]), target[valid], valid, depth_scale,
+                             max_highlight_error_deg)
+    chosen, rank_reason = _choose_rank(rank, ambient, solved)
+    best = solved[chosen]
+    stats = {**best.stats, "rank": chosen, "rank_reason": rank_reason,
+             "ambient_share": [float(v) for v in ambient.share] if ambient is not None else None}
+    if best.reason is not None:
+        return keep(best.reason, stats, best.fitted_map)
+    fit, b, lights, normals, fitted, fitted_map = (best.fit, best.b, best.lights, best.normals, best.fitted,
+                                                   best.fitted_map)
     decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
     if not decision.apply:
         return keep(decision.reason, stats, fitted_map)
     out = np.zeros((height, width, 3), np.float32)
     out[valid] = normals
     albedo = np.zeros((height, width, 3), np.float32)
-    albedo[valid] = _albedo(images, valid, normals, lights, fit.inliers & fit.images)
+    ambient_light = np.zeros(num)
+    if chosen == 4 and ambient is not None:  # the ambient part in the lights' units: albedo |b| x ambient_light
+        size = np.linalg.norm(b[fitted], axis=1)
+        ambient_light = ambient.ambient * float(np.median(ambient.image[fitted] / np.maximum(size, 1e-12)))
+    stats["ambient"] = [float(v) for v in ambient_light]
+    albedo[valid] = _albedo(images, valid, normals, lights, fit.inliers & fit.images, ambient_light)
     resolved = lights.T.astype(np.float32)
     resolved[~fit.images] = np.nan
     return UncalibratedResult(out, valid, albedo, resolved, fitted_map, True, decision.reason, stats)
