@@ -9,8 +9,9 @@ light files).
 
 Per object, alpha and seed (images drawn as ``geoprior predict --max-images 16 --seed S`` draws them): the
 network alone, the default (network + the uncalibrated stage, ``shading="auto"``), whether the stage was
-applied, and, where it was, the recovered lights against the calibration (mean angle after the frame, and the
-intensities' mean relative error after one common scale, over the images the stage used).
+applied, the rank it chose, the ambient share it found against the one added (over the mask, mean over
+the images), and, where it was applied, the recovered lights against the calibration (mean angle after the
+frame, and the intensities' mean relative error after one common scale, over the images the stage used).
 
     python benchmarks/ambient_real.py [--data ../shared/real_dev/diligent_crop] [--alphas 0,1,3] [--seeds 0,1,2]
         [--cache /tmp/ambient/net] [--json out.json] [--threads 1]
@@ -118,15 +119,16 @@ def main() -> None:
     alphas = [float(a) for a in args.alphas.split(",")]
     seeds = [int(s) for s in args.seeds.split(",")]
     rows = []
-    print("| object | alpha | seed | network (°) | default (°) | applied | rank | light dir. error (°) "
-          "| intensity error | stage s |")
-    print("|---|---:|---:|---:|---:|---|---:|---:|---:|---:|")
+    print("| object | alpha | seed | network (°) | default (°) | applied | rank | ambient share found / true "
+          "| light dir. error (°) | intensity error | stage s |")
+    print("|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|")
     for name in args.objects.split(","):
         base = read_object(args.data / name)
         albedo = calibrated_albedo(base)
         grey_intensity = base.light_intensities @ RGB2GRAY_WEIGHTS
         for alpha in alphas:
             obj = with_ambient(base, albedo, alpha)
+            added = (obj.images - with_ambient(base, albedo, 0.0).images)[:, base.mask] @ RGB2GRAY_WEIGHTS  # [K, P]
             for seed in seeds:
                 net = _network(predictor, obj, seed, args.cache, f"{name}_a{alpha:g}_s{seed}")
                 indices = net["indices"]
@@ -137,15 +139,21 @@ def main() -> None:
                 auto = mean_angular_error(stage.normals, obj.normal_gt, obj.mask, protocol="mask")
                 direction, strength = light_errors(stage.lights, base.light_dirs[indices], grey_intensity[indices])
                 rank = stage.statistics.get("rank", 3)
+                total = obj.images[indices][:, base.mask] @ RGB2GRAY_WEIGHTS
+                true_share = float(np.mean(added[indices].sum(axis=1) / total.sum(axis=1)))
+                found = stage.statistics.get("ambient_share")
+                found_share = float(np.mean(found)) if found is not None else float("nan")
                 rows.append({"object": name, "alpha": alpha, "seed": seed, "network": off, "default": auto,
                              "applied": stage.applied, "reason": stage.reason, "rank": rank,
+                             "ambient_share": found_share, "ambient_share_true": true_share,
                              "light_direction_deg": direction, "light_intensity_error": strength,
                              "stage_s": elapsed,
                              "statistics": {k: v for k, v in stage.statistics.items()
                                             if isinstance(v, (int, float, str, bool, type(None)))}})
                 print(f"| {name} | {alpha:g} | {seed} | {off:.2f} | {auto:.2f} | {'yes' if stage.applied else 'no'} "
-                      f"| {rank} | {direction:.1f} | {strength:.3f} | {elapsed:.1f} |", flush=True)
-                print(f"<!-- {stage.reason} -->", flush=True)
+                      f"| {rank} | {found_share:.2f} / {true_share:.2f} | {direction:.1f} | {strength:.3f} "
+                      f"| {elapsed:.1f} |", flush=True)
+                print(f"<!-- {stage.statistics.get('rank_reason')}; {stage.reason} -->", flush=True)
     print("\n| alpha | seed | network mean (°) | default mean (°) | applied |")
     print("|---:|---:|---:|---:|---:|")
     for alpha in alphas:

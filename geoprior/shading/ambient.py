@@ -1,18 +1,26 @@
 """Ambient light in the image model: images = albedo x (ambient_k + light_k . n), a robust rank-4 factorisation.
 
-Light adds up: a room light that stays while the moving light moves adds the same ambient image A [P] (albedo x
-ambient, darker in concavities) to every image, so the images are rank 4, A 1^T + B L, not rank 3. Unclamped,
-that split is ambiguous (A + b . c with lights l - c fits the same lit values); the attached and cast shadows fix
-it: where b . l_k <= 0 only the ambient lights a pixel, I = A. The fit alternates per image (l_k from its lit
-values less A) and per pixel ((A, b) from its lit values and its shadowed ones), with the same per-value
-rejection as rank 3 (highlights brighter than the fit, saturated and unreadable values), from the prior's normals.
-The images less A are then one distant light per image again, and the rest of the stage (rank-3 factorisation,
-integrability to GBR, its resolution) runs on them unchanged.
+Light adds up: a room light that stays while the moving light moves adds albedo x ambient_k to image k, so the
+images are rank 4 (the albedo and the albedo-scaled normal), not rank 3. Unclamped, the split is ambiguous (the
+Lorentz family of the first-order lighting model: an ambient trades against the lights' common component and
+the normals); the attached and cast shadows, where only the ambient lights a pixel, and |b| = albedo fix it.
+The fit, from the prior's normals, with the same per-value rejection as rank 3 (highlights brighter than the
+fit, saturated and unreadable values; values the fit puts in shadow are fitted as ambient alone):
+
+1. a start with a free ambient per pixel (per image l_k, per pixel (A, b) by least squares; A alone trades
+   against the normal's z, since the lights all face the camera, so it is only a start);
+2. the albedo-tied model I = |b| ambient_k + max(0, b . l_k): per image (ambient_k, l_k) by least squares on
+   its lit and shadowed values, per pixel b by Gauss-Newton.
+
+The images less |b| ambient_k are then one distant light per image again, and the rest of the stage (rank-3
+factorisation, integrability to GBR, its resolution) runs on them unchanged.
 
 Tried and left out: a free rank-4 factorisation with the ambient as the functional w . F_k = 1 and its image set
 by the shadowed values (the lights' common z-component mimics a constant ambient: share 0.4-0.7 found on renders
-with none), and integrability in four dimensions for the normal part (the rank-3 equation in bivectors, twelve
-unknowns; gap 3-5 on renders where the rank-3 gap is in the hundreds).
+with none); integrability in four dimensions for the normal part (the rank-3 equation in bivectors, twelve
+unknowns; gap 3-5 on renders where the rank-3 gap is in the hundreds); the tied model alone from the prior
+(diverges); the free per-pixel ambient alone (mean share right, per pixel noisy: ball at as much ambient as
+light 3-6 deg against 2-3.5 with the tied model).
 """
 
 from __future__ import annotations
@@ -21,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoprior.shading.factor import IntensityMatrix, solve_lights
+from geoprior.shading.factor import IntensityMatrix, solve3, solve_lights
 
 __all__ = ["AmbientFit", "ambient_fit", "remove_ambient"]
 
@@ -45,10 +53,60 @@ class AmbientFit:
     explained_gain: float
 
 
+def _median_abs(residual: np.ndarray, where: np.ndarray) -> float:
+    """Median |residual| over ``where`` (past 70,000 values, from an even subsample of 10,000 or more)."""
+    values = np.abs(residual[where])
+    return float(np.median(values[:: max(1, len(values) // 10_000)] if len(values) > 70_000 else values)) \
+        if len(values) else 0.0
+
+
+def _outer(x: np.ndarray) -> np.ndarray:
+    """Row-wise outer products: [N, D] -> [N, D * D]."""
+    return (x[:, :, None] * x[:, None, :]).reshape(len(x), -1)
+
+
+def _tied(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, kept: np.ndarray, shadow: np.ndarray,
+          iterations: int, spread: float, floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                                 np.ndarray]:
+    """The albedo-tied model I = |b| ambient_k + max(0, b . l_k): per image (ambient_k, l_k) by least squares on
+    its lit and shadowed values, per pixel b by a Gauss-Newton step. Returns (b, ambient [K], lights [3, K],
+    kept, shadow)."""
+    coefficients = np.zeros((4, intensity.shape[1]))
+    for _ in range(iterations):
+        albedo = np.linalg.norm(b, axis=1)
+        lit_rows = np.concatenate([albedo[:, None], b], axis=1)  # [P, 4]
+        w_lit, w_shadow = kept.astype(np.float64), shadow.astype(np.float64)
+        gram = (w_lit.T @ _outer(lit_rows)).reshape(-1, 4, 4)
+        gram[:, 0, 0] += w_shadow.T @ albedo**2
+        rhs = (w_lit * intensity).T @ lit_rows
+        rhs[:, 0] += (w_shadow * intensity).T @ albedo
+        coefficients = np.linalg.solve(gram + 1e-9 * np.eye(4), rhs[..., None])[..., 0].T
+        ambient, lights = coefficients[0], coefficients[1:]
+        used = (kept | shadow).astype(np.float64)
+        for _ in range(2):  # Gauss-Newton on b; Jacobian per value u a_k + [lit] l_k, u = b / |b|
+            size = np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+            u, lit = b / size, kept.astype(np.float64)
+            residual = (intensity - size * ambient[None] - lit * (b @ lights)) * used
+            s0 = used @ ambient**2  # [P]
+            cross = (lit * ambient[None]) @ lights.T  # [P, 3] (lit implies used)
+            gram = (s0[:, None, None] * (u[:, :, None] * u[:, None, :]) + u[:, :, None] * cross[:, None, :]
+                    + cross[:, :, None] * u[:, None, :] + (lit @ _outer(lights.T)).reshape(-1, 3, 3))
+            rhs = u * (residual @ ambient)[:, None] + (residual * lit) @ lights.T
+            b = b + solve3(gram + 1e-9 * np.eye(3), rhs)
+        albedo = np.linalg.norm(b, axis=1)
+        direct = b @ lights
+        residual = intensity - albedo[:, None] * ambient[None] - np.clip(direct, 0, None)
+        clean = readable & (residual < max(spread * _median_abs(residual, readable), floor))
+        kept, shadow = clean & (direct > 0), clean & (direct <= 0)
+    return b, coefficients[0], coefficients[1:], kept, shadow
+
+
 def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarray, *, iterations: int = 8,
-                spread: float = 2.5, floor: float = 0.02) -> AmbientFit:
+                tied_iterations: int = 8, spread: float = 2.5, floor: float = 0.02) -> AmbientFit:
     """The ambient part of the images in ``matrix`` (P pixels), fitted from ``prior`` [P, 3] unit normals;
-    ``rank3_fit`` [P, K] is the rank-3 factorisation's product, for the comparison. Lit values brighter than the
+    ``rank3_fit`` [P, K] is the rank-3 factorisation's product, for the comparison. First ``iterations`` of a
+    free ambient per pixel (a start: it trades against the normal's z, since the lights all face the camera),
+    then ``tied_iterations`` of the albedo-tied model, ambient = |b| x ambient_k. Lit values brighter than the
     fit by more than ``spread`` median residuals (nor by ``floor``) are left out as highlights."""
     intensity, images = matrix.intensity, matrix.images
     readable = (matrix.usable if matrix.readable is None else matrix.readable) & images[None]
@@ -56,37 +114,34 @@ def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarra
     darkest = np.min(np.where(readable, intensity, np.inf), axis=1)
     ambient = np.where(np.isfinite(darkest), darkest, 0.0)  # each pixel's darkest value: its ambient, if shadowed
     kept, shadow = matrix.usable & images[None], np.zeros_like(readable)
-    rows = np.zeros((4, intensity.shape[1]))
     for _ in range(iterations):
         lights = solve_lights(intensity - ambient[:, None], kept.astype(np.float64), b)
         direct = b @ lights
         residual = intensity - ambient[:, None] - np.clip(direct, 0, None)
-        scale = float(np.median(np.abs(residual[readable]))) if readable.any() else 0.0
-        clean = readable & (residual < max(spread * scale, floor))
+        clean = readable & (residual < max(spread * _median_abs(residual, readable), floor))
         kept, shadow = clean & (direct > 0), clean & (direct <= 0)
         # per pixel (A, b): lit values A + b . l_k, shadowed ones A alone
         rows = np.concatenate([np.ones((1, lights.shape[1])), lights], axis=0)  # [4, K]
         w_lit, w_shadow = kept.astype(np.float64), shadow.astype(np.float64)
-        gram = np.einsum("pk,ik,jk->pij", w_lit, rows, rows)
+        gram = (w_lit @ _outer(rows.T)).reshape(-1, 4, 4)
         gram[:, 0, 0] += w_shadow.sum(axis=1)
         rhs = (w_lit * intensity) @ rows.T
         rhs[:, 0] += (w_shadow * intensity).sum(axis=1)
         solved = np.linalg.solve(gram + 1e-9 * np.eye(4), rhs[..., None])[..., 0]
         ambient, b = np.clip(solved[:, 0], 0.0, None), solved[:, 1:]
-    # a pixel's own ambient trades against its normal's z (the lights all face the camera): keep the albedo
-    # x one ambient coefficient, the least-squares one over the pixels
+    b, coefficients, lights, kept, shadow = _tied(intensity, readable, b, kept, shadow, tied_iterations, spread,
+                                                  floor)
     albedo = np.linalg.norm(b, axis=1)
-    coefficient = float(ambient @ albedo / max(albedo @ albedo, 1e-12))
-    part = coefficient * albedo[:, None] * np.ones(intensity.shape[1])[None]
+    part = albedo[:, None] * coefficients[None]
     total = np.sum(np.where(readable, intensity, 0.0), axis=0)
     share = np.divide(np.sum(np.where(readable, part, 0.0), axis=0), total, out=np.zeros(len(total)),
                       where=total > 0)
-    model = ambient[:, None] + np.clip(b @ rows[1:], 0, None)
+    model = part + np.clip(b @ lights, 0, None)
     used = kept | shadow
     residual4 = float(np.sum((intensity - model)[used] ** 2))
     residual3 = float(np.sum((intensity - np.clip(rank3_fit, 0, None))[used] ** 2))
     gain = 1.0 - residual4 / residual3 if residual3 > 0 else 0.0
-    return AmbientFit(albedo, np.full(intensity.shape[1], coefficient), share, gain)
+    return AmbientFit(albedo, coefficients, share, gain)
 
 
 def remove_ambient(matrix: IntensityMatrix, fit: AmbientFit, *, dark: float = 0.02) -> IntensityMatrix:

@@ -14,7 +14,8 @@ import numpy as np
 
 from geoprior.io.images import RGB2GRAY_WEIGHTS
 
-__all__ = ["Factorisation", "IntensityMatrix", "factorise", "intensity_matrix", "unit"]
+__all__ = ["Factorisation", "IntensityMatrix", "factorise", "intensity_matrix", "solve3", "solve_lights",
+           "solve_normals", "unit"]
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -80,7 +81,7 @@ def _outer(x: np.ndarray) -> np.ndarray:
     return (x[:, :, None] * x[:, None, :]).reshape(len(x), 9)
 
 
-def _solve3(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+def solve3(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """Batched 3 x 3 solves by cofactors (gram [N, 3, 3] symmetric positive semi-definite, rhs [N, 3]);
     several times faster than ``np.linalg.solve`` for many small systems; singular systems give 0."""
     a, b, c = gram[:, 0, 0], gram[:, 0, 1], gram[:, 0, 2]
@@ -104,7 +105,7 @@ def solve_normals(intensity: np.ndarray, weights: np.ndarray, lights: np.ndarray
     """Weighted least squares per pixel: B [P, 3] from I [P, K], W [P, K], L [3, K]."""
     gram = (weights @ _outer(lights.T)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
     rhs = (weights * intensity) @ lights.T  # [P, 3]
-    return _solve3(gram, rhs)
+    return solve3(gram, rhs)
 
 
 @dataclass(frozen=True)

@@ -20,34 +20,27 @@ from geoprior.shading.factor import Factorisation, IntensityMatrix, factorise, i
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.shading.ldr import ldr_depth_scale
 
-__all__ = ["AMBIENT_GAP_RATIO", "AMBIENT_SHARE", "MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
+__all__ = ["AMBIENT_SHARE", "MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
 
 #: Fewer images than this leave too few lit, highlight-free observations per pixel for a reliable fit.
 MIN_IMAGES = 6
 #: Fewer fitted object pixels than this cannot fix the 3 x 3 ambiguity.
 MIN_PIXELS = 64
-#: rank "auto" tries the ambient model (rank 4) when the ambient part it finds is at least this share of the
-#: images' brightness (mean over the images; 0.16-0.27 on DiLiGenT's dark-room captures, where the ambient is
-#: an interreflection or the fit's trade of ambient against the normals' z; 0.57-0.66 on ball and cat with as
-#: much ambient as direct light added), and keeps it when its integrability gap is at least
-#: AMBIENT_GAP_RATIO x rank 3's (benchmarks/ambient_real.py; set there, docs/demo_model.md).
-AMBIENT_SHARE = 0.35
-AMBIENT_GAP_RATIO = 0.8
+#: rank "auto" fits the ambient model (rank 4) when the ambient part it finds is at least this share of the
+#: images' brightness (mean over the images). Found on DiLiGenT's dark-room captures: -0.2-0.03 but one draw of
+#: reading, 0.18; with as much ambient as direct light added (true share 0.5-0.6): ball 0.52-0.62, cat 0.31-0.41,
+#: reading -0.03-0.11 (benchmarks/ambient_real.py, three objects; docs/demo_model.md).
+AMBIENT_SHARE = 0.2
 
 
-def _choose_rank(rank: str | int, fit: AmbientFit | None, solved: dict[int, _Resolved]) -> tuple[int, str]:
-    """(3 or 4, why) from the requested ``rank``, the ambient fit and the stage resolved at each rank tried."""
+def _choose_rank(rank: str | int, fit: AmbientFit | None) -> tuple[int, str]:
+    """(3 or 4, why) from the requested ``rank`` and the ambient fit (None when rank 3 was asked for)."""
     share = float(np.mean(fit.share)) if fit is not None else float("nan")
     if rank in (3, 4):
         return int(rank), f"rank {rank}: asked for; ambient share {share:.3f}"
-    if 4 not in solved:
-        return 3, f"rank 3: ambient share {share:.3f} < {AMBIENT_SHARE}"
-    gap3, gap4 = (solved[r].stats.get("integrability_gap", 0.0) for r in (3, 4))
-    if gap4 >= AMBIENT_GAP_RATIO * gap3:
-        return 4, (f"rank 4: ambient share {share:.3f} >= {AMBIENT_SHARE}, integrability gap with the ambient "
-                   f"removed {gap4:.2f} >= {AMBIENT_GAP_RATIO} x rank 3's {gap3:.2f}")
-    return 3, (f"rank 3: ambient share {share:.3f} >= {AMBIENT_SHARE}, but the integrability gap with the ambient "
-               f"removed {gap4:.2f} < {AMBIENT_GAP_RATIO} x rank 3's {gap3:.2f}")
+    if share >= AMBIENT_SHARE:
+        return 4, f"rank 4: ambient share {share:.3f} >= {AMBIENT_SHARE} (an ambient light: removed before the fit)"
+    return 3, f"rank 3: ambient share {share:.3f} < {AMBIENT_SHARE} (no ambient light to speak of)"
 
 
 @dataclass(frozen=True)
@@ -191,7 +184,7 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     they agree with it within ``max_highlight_error_deg``, else the diffuse maxima set the depth scale; "prior":
     the prior's GBR is kept. rank 3: one distant light per image; 4: plus an ambient light (albedo x ambient_k
     added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4 when the ambient part is at
-    least :data:`AMBIENT_SHARE` of the images and the rank-4 fit explains them better
+    least :data:`AMBIENT_SHARE` of the images
     (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"`` [K], ``"ambient"`` [K] in the lights' units).
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
@@ -221,16 +214,14 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
                     f"(needs {MIN_IMAGES})", {"saturated_fraction": matrix.saturated_fraction})
     fit = factorise(matrix, target[valid])
     ambient = ambient_fit(matrix, target[valid], fit.b @ fit.lights) if rank != 3 else None
-    solved = {3: _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)} if rank != 4 else {}
-    wanted = rank == 4 or (rank == "auto" and ambient is not None and float(np.mean(ambient.share)) >= AMBIENT_SHARE)
-    if ambient is not None and wanted:
-        removed = remove_ambient(matrix, ambient, dark=dark)
-        solved[4] = _resolve(removed, factorise(removed, target[valid]), target[valid], valid, depth_scale,
-                             max_highlight_error_deg)
-    chosen, rank_reason = _choose_rank(rank, ambient, solved)
-    best = solved[chosen]
+    chosen, rank_reason = _choose_rank(rank, ambient)
+    if chosen == 4 and ambient is not None:
+        matrix = remove_ambient(matrix, ambient, dark=dark)
+        fit = factorise(matrix, target[valid])
+    best = _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)
     stats = {**best.stats, "rank": chosen, "rank_reason": rank_reason,
-             "ambient_share": [float(v) for v in ambient.share] if ambient is not None else None}
+             "ambient_share": [float(v) for v in ambient.share] if ambient is not None else None,
+             "ambient_explained_gain": ambient.explained_gain if ambient is not None else None}
     if best.reason is not None:
         return keep(best.reason, stats, best.fitted_map)
     fit, b, lights, normals, fitted, fitted_map = (best.fit, best.b, best.lights, best.normals, best.fitted,
