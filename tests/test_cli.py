@@ -294,7 +294,8 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
     error down, writes the albedo it recovered, and result.json says what ran and why."""
     from geoprior.render.blob import render_blob, write_diligent
 
-    folder = write_diligent(render_blob(size=48, num_lights=16, seed=1), tmp_path / "blobPNG")  # lights for Woodham
+    scene = render_blob(size=48, num_lights=16, seed=1)
+    folder = write_diligent(scene, tmp_path / "blobPNG")  # lights for Woodham
     maes, records = {}, {}
     for label, flag in (("off", ["--shading", "off"]), ("auto", []), ("on", ["--refine-shading"])):
         out = tmp_path / label
@@ -304,6 +305,7 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
         assert record["settings"]["shading"] == label and record["shading"]["mode"] == label
         maes[label] = record["mae_deg"]
         assert ("albedo.png" in record["outputs"]) is (label != "off")
+        assert ("lights.json" in record["outputs"] and "lights.lp" in record["outputs"]) is (label != "off")
     assert records["off"]["shading"] == {"mode": "off", "applied": False, "reason": "shading off"}
     auto = records["auto"]["shading"]
     assert auto["applied"] and auto["reason"]
@@ -312,6 +314,14 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
     assert albedo is not None and albedo.shape[:2] == (48, 48) and albedo[~read_mask_png(tmp_path / "auto")].max() == 0
     assert maes["on"] == pytest.approx(maes["auto"])  # auto applied it: the same normals
     assert maes["auto"] < 8.0 < maes["off"]  # measured 5.53 against 12.81
+    lights = json.loads((tmp_path / "auto" / "blobPNG" / "lights.json").read_text())["images"]
+    found = {row["file"]: row["direction"] for row in lights if row["direction"] is not None}
+    truth = dict(zip(records["auto"]["images"], records["auto"]["indices"]))
+    angles = [np.degrees(np.arccos(np.clip(np.dot(found[name], scene.light_dirs[truth[name]]), -1, 1)))
+              for name in found]
+    assert len(found) >= 12 and np.mean(angles) < 10.0  # the stage's lights, no lights given
+    lp = (tmp_path / "auto" / "blobPNG" / "lights.lp").read_text().splitlines()
+    assert int(lp[0]) == len(found) == len(lp) - 1
 
 
 def read_mask_png(out: Path) -> np.ndarray:

@@ -25,6 +25,7 @@ from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
 from geoprior.io.identity import finished_record, object_identity
 from geoprior.io.images import write_error_map, write_tiled_preview
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
+from geoprior.io.lights import write_lights_json, write_lp
 from geoprior.io.objects import PSObject, read_object
 from geoprior.predict import Predictor
 from geoprior.shading import MIN_IMAGES, THRESHOLDS
@@ -164,6 +165,12 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             written.append(write_error_map(tmp / "error.png", result.error, 90.0, mask=result.eval_mask).name)
             written.append(write_error_map(tmp / "error30.png", result.error, 30.0, mask=result.eval_mask).name)
         written.append(write_tiled_preview(tmp / "inputs.png", _preview_stack(obj, result.indices)).name)
+        if stage is not None and stage.applied:  # the stage's lights, in the output's frame
+            names = [obj.files[i].name for i in result.indices] if obj.files else [str(i) for i in result.indices]
+            ambient = np.asarray(stage.statistics.get("ambient", np.zeros(len(names))), dtype=np.float64)
+            written.append(write_lights_json(tmp / "lights.json", stage.lights, names, frame=settings["frame"],
+                                             ambient=ambient).name)
+            written.append(write_lp(tmp / "lights.lp", stage.lights, names, frame=settings["frame"]).name)
         surface_record = _write_surface(tmp, obj, result, args) if args.surface else None
         if surface_record is not None and "error" not in surface_record:
             written += surface_record["outputs"]
