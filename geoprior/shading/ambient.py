@@ -43,14 +43,16 @@ def _solve_batched(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class AmbientFit:
     """image [P] the albedo of the fit (|b|, in the matrix's units), ambient [K] each image's ambient coefficient
-    (image x ambient_k is the ambient part of image k), share [K] the ambient part's
-    share of each image's readable brightness, explained_gain: how much of the clamped rank-3 residual the
-    ambient model removes (1 - its squared residual / rank 3's, on the values it used)."""
+    (image x ambient_k is the ambient part of image k), share [K] the ambient part's share of each image's
+    readable brightness, explained_gain: how much of the clamped rank-3 residual the ambient model removes
+    (1 - its squared residual / rank 3's, on the values it used), lights [3, K] the tied model's lights (in
+    the prior's frame, up to the fit's)."""
 
     image: np.ndarray
     ambient: np.ndarray
     share: np.ndarray
     explained_gain: float
+    lights: np.ndarray
 
 
 def _median_abs(residual: np.ndarray, where: np.ndarray) -> float:
@@ -66,13 +68,18 @@ def _outer(x: np.ndarray) -> np.ndarray:
 
 
 def _tied(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, kept: np.ndarray, shadow: np.ndarray,
-          iterations: int, spread: float, floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                                 np.ndarray]:
+          iterations: int, spread: float, floor: float, fixed: np.ndarray | None = None
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The albedo-tied model I = |b| ambient_k + max(0, b . l_k): per image (ambient_k, l_k) by least squares on
-    its lit and shadowed values, per pixel b by a Gauss-Newton step. Returns (b, ambient [K], lights [3, K],
-    kept, shadow)."""
-    coefficients = np.zeros((4, intensity.shape[1]))
+    its lit and shadowed values (or ``fixed`` [4, K] rows ambient_k, l_k), per pixel b by Gauss-Newton steps.
+    Returns (b, ambient [K], lights [3, K], kept, shadow)."""
+    coefficients = np.zeros((4, intensity.shape[1])) if fixed is None else fixed
     for _ in range(iterations):
+        if fixed is not None:
+            ambient, lights = coefficients[0], coefficients[1:]
+            b = _tied_pixels(intensity, b, kept, shadow, ambient, lights)
+            kept, shadow = _classify(intensity, readable, b, ambient, lights, spread, floor)
+            continue
         albedo = np.linalg.norm(b, axis=1)
         lit_rows = np.concatenate([albedo[:, None], b], axis=1)  # [P, 4]
         w_lit, w_shadow = kept.astype(np.float64), shadow.astype(np.float64)
@@ -82,32 +89,59 @@ def _tied(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, kept: np.n
         rhs[:, 0] += (w_shadow * intensity).T @ albedo
         coefficients = np.linalg.solve(gram + 1e-9 * np.eye(4), rhs[..., None])[..., 0].T
         ambient, lights = coefficients[0], coefficients[1:]
-        used = (kept | shadow).astype(np.float64)
-        for _ in range(2):  # Gauss-Newton on b; Jacobian per value u a_k + [lit] l_k, u = b / |b|
-            size = np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
-            u, lit = b / size, kept.astype(np.float64)
-            residual = (intensity - size * ambient[None] - lit * (b @ lights)) * used
-            s0 = used @ ambient**2  # [P]
-            cross = (lit * ambient[None]) @ lights.T  # [P, 3] (lit implies used)
-            gram = (s0[:, None, None] * (u[:, :, None] * u[:, None, :]) + u[:, :, None] * cross[:, None, :]
-                    + cross[:, :, None] * u[:, None, :] + (lit @ _outer(lights.T)).reshape(-1, 3, 3))
-            rhs = u * (residual @ ambient)[:, None] + (residual * lit) @ lights.T
-            b = b + solve3(gram + 1e-9 * np.eye(3), rhs)
-        albedo = np.linalg.norm(b, axis=1)
-        direct = b @ lights
-        residual = intensity - albedo[:, None] * ambient[None] - np.clip(direct, 0, None)
-        clean = readable & (residual < max(spread * _median_abs(residual, readable), floor))
-        kept, shadow = clean & (direct > 0), clean & (direct <= 0)
+        b = _tied_pixels(intensity, b, kept, shadow, ambient, lights)
+        kept, shadow = _classify(intensity, readable, b, ambient, lights, spread, floor)
     return b, coefficients[0], coefficients[1:], kept, shadow
 
 
+def _tied_pixels(intensity: np.ndarray, b: np.ndarray, kept: np.ndarray, shadow: np.ndarray, ambient: np.ndarray,
+                 lights: np.ndarray, steps: int = 2) -> np.ndarray:
+    """Gauss-Newton steps on each pixel's b [P, 3] for I = |b| ambient_k + [lit] b . l_k over its ``kept`` (lit)
+    and ``shadow`` values; the Jacobian of a value is u ambient_k + [lit] l_k, u = b / |b|."""
+    used = (kept | shadow).astype(np.float64)
+    lit = kept.astype(np.float64)
+    lights_outer = (lit @ _outer(lights.T)).reshape(-1, 3, 3)
+    cross = (lit * ambient[None]) @ lights.T  # [P, 3] (lit implies used)
+    s0 = used @ ambient**2  # [P]
+    for _ in range(steps):
+        size = np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+        u = b / size
+        residual = (intensity - size * ambient[None] - lit * (b @ lights)) * used
+        gram = (s0[:, None, None] * (u[:, :, None] * u[:, None, :]) + u[:, :, None] * cross[:, None, :]
+                + cross[:, :, None] * u[:, None, :] + lights_outer)
+        rhs = u * (residual @ ambient)[:, None] + (residual * lit) @ lights.T
+        b = b + solve3(gram + 1e-9 * np.eye(3), rhs)
+    return b
+
+
+def _classify(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, ambient: np.ndarray, lights: np.ndarray,
+              spread: float, floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """(kept [P, K]: lit values the tied model explains, shadow: values it puts in shadow); values brighter than
+    the model by more than ``spread`` median residuals (and ``floor``) are neither."""
+    direct = b @ lights
+    residual = intensity - np.linalg.norm(b, axis=1)[:, None] * ambient[None] - np.clip(direct, 0, None)
+    clean = readable & (residual < max(spread * _median_abs(residual, readable), floor))
+    return clean & (direct > 0), clean & (direct <= 0)
+
+
 def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarray, *, iterations: int = 8,
-                tied_iterations: int = 8, spread: float = 2.5, floor: float = 0.02) -> AmbientFit:
+                tied_iterations: int = 8, spread: float = 2.5, floor: float = 0.02,
+                max_pixels: int = 40_000) -> AmbientFit:
     """The ambient part of the images in ``matrix`` (P pixels), fitted from ``prior`` [P, 3] unit normals;
     ``rank3_fit`` [P, K] is the rank-3 factorisation's product, for the comparison. First ``iterations`` of a
     free ambient per pixel (a start: it trades against the normal's z, since the lights all face the camera),
     then ``tied_iterations`` of the albedo-tied model, ambient = |b| x ambient_k. Lit values brighter than the
-    fit by more than ``spread`` median residuals (nor by ``floor``) are left out as highlights."""
+    fit by more than ``spread`` median residuals (nor by ``floor``) are left out as highlights. Past
+    ``max_pixels`` pixels, the images' coefficients are fitted on an even subsample of them, and every pixel's
+    b then from those."""
+    if len(matrix.intensity) > max_pixels:
+        step = int(np.ceil(len(matrix.intensity) / max_pixels))
+        rows = slice(None, None, step)
+        sample = IntensityMatrix(matrix.intensity[rows], matrix.usable[rows], matrix.images,
+                                 matrix.saturated_fraction, None if matrix.readable is None else matrix.readable[rows])
+        found = ambient_fit(sample, prior[rows], rank3_fit[rows], iterations=iterations,
+                            tied_iterations=tied_iterations, spread=spread, floor=floor, max_pixels=max_pixels)
+        return _all_pixels(matrix, prior, rank3_fit, found, spread, floor)
     intensity, images = matrix.intensity, matrix.images
     readable = (matrix.usable if matrix.readable is None else matrix.readable) & images[None]
     b = prior.astype(np.float64) * np.percentile(intensity[matrix.usable], 90) if matrix.usable.any() else prior
@@ -131,6 +165,33 @@ def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarra
         ambient, b = np.clip(solved[:, 0], 0.0, None), solved[:, 1:]
     b, coefficients, lights, kept, shadow = _tied(intensity, readable, b, kept, shadow, tied_iterations, spread,
                                                   floor)
+    return _summary(matrix, rank3_fit, b, coefficients, lights, kept, shadow)
+
+
+def _all_pixels(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarray, found: AmbientFit,
+                spread: float, floor: float) -> AmbientFit:
+    """Every pixel's b under the coefficients ``found`` on a subsample: linearised at the prior's direction
+    (|b| ~ prior . b) for a start, then the tied model's Gauss-Newton steps."""
+    intensity = matrix.intensity
+    readable = (matrix.usable if matrix.readable is None else matrix.readable) & matrix.images[None]
+    ambient, lights = found.ambient, found.lights
+    kept = matrix.usable & matrix.images[None]
+    # start: I = b . (ambient_k prior + l_k) on the usable values, a 3 x 3 solve per pixel
+    weights = kept.astype(np.float64)
+    rows = prior[:, None, :] * ambient[None, :, None] + lights.T[None]  # [P, K, 3]
+    gram = np.einsum("pk,pki,pkj->pij", weights, rows, rows) + 1e-9 * np.eye(3)
+    b = solve3(gram, np.einsum("pk,pk,pki->pi", weights, intensity, rows))
+    kept, shadow = _classify(intensity, readable, b, ambient, lights, spread, floor)
+    coefficients = np.concatenate([ambient[None], lights], axis=0)
+    b, _, _, kept, shadow = _tied(intensity, readable, b, kept, shadow, 2, spread, floor, fixed=coefficients)
+    return _summary(matrix, rank3_fit, b, ambient, lights, kept, shadow)
+
+
+def _summary(matrix: IntensityMatrix, rank3_fit: np.ndarray, b: np.ndarray, coefficients: np.ndarray,
+             lights: np.ndarray, kept: np.ndarray, shadow: np.ndarray) -> AmbientFit:
+    """The :class:`AmbientFit` of the tied model's b [P, 3], ambient_k [K] and lights [3, K]."""
+    intensity = matrix.intensity
+    readable = (matrix.usable if matrix.readable is None else matrix.readable) & matrix.images[None]
     albedo = np.linalg.norm(b, axis=1)
     part = albedo[:, None] * coefficients[None]
     total = np.sum(np.where(readable, intensity, 0.0), axis=0)
@@ -141,7 +202,7 @@ def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarra
     residual4 = float(np.sum((intensity - model)[used] ** 2))
     residual3 = float(np.sum((intensity - np.clip(rank3_fit, 0, None))[used] ** 2))
     gain = 1.0 - residual4 / residual3 if residual3 > 0 else 0.0
-    return AmbientFit(albedo, coefficients, share, gain)
+    return AmbientFit(albedo, coefficients, share, gain, lights)
 
 
 def remove_ambient(matrix: IntensityMatrix, fit: AmbientFit, *, dark: float = 0.02) -> IntensityMatrix:

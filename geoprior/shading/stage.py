@@ -215,10 +215,18 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     fit = factorise(matrix, target[valid])
     ambient = ambient_fit(matrix, target[valid], fit.b @ fit.lights) if rank != 3 else None
     chosen, rank_reason = _choose_rank(rank, ambient)
+    original = matrix
     if chosen == 4 and ambient is not None:
         matrix = remove_ambient(matrix, ambient, dark=dark)
         fit = factorise(matrix, target[valid])
     best = _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)
+    if chosen == 4 and best.b is not None:  # the residual of ambient + direct against the images themselves
+        rows, used = best.fitted, best.fit.images
+        direct = np.clip(best.b[rows] @ best.lights[:, used], 0, None)
+        left = float(np.abs(matrix.intensity[rows][:, used] - direct).sum())
+        best.stats.update(lambertian_residual_direct=best.stats["lambertian_residual"],
+                          lambertian_residual=left / max(float(np.abs(original.intensity[rows][:, used]).sum()),
+                                                         1e-12))
     stats = {**best.stats, "rank": chosen, "rank_reason": rank_reason,
              "ambient_share": [float(v) for v in ambient.share] if ambient is not None else None,
              "ambient_explained_gain": ambient.explained_gain if ambient is not None else None}
