@@ -17,6 +17,7 @@ import numpy as np
 from geoprior.shading.ambient import AmbientFit, ambient_fit, remove_ambient
 from geoprior.shading.decide import Decision, decide, lambertian_residual, light_statistics
 from geoprior.shading.factor import Factorisation, IntensityMatrix, factorise, intensity_matrix, unit
+from geoprior.shading.frame import PLANE_SHARE, Plane, frame_scores, plane_gbr, support_plane
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.shading.ldr import ldr_depth_scale
 
@@ -82,6 +83,7 @@ def _resolve(matrix: IntensityMatrix, fit: Factorisation, target: np.ndarray, va
     lights = np.linalg.solve(integrability.frame, fit.lights)
     gbr = gbr_from_prior(b[fitted], target[fitted])
     b, lights = b @ gbr, np.linalg.solve(gbr, lights)
+    from_prior = b
     resolve, highlight_error, source = np.eye(3), None, "prior"
     if depth_scale == "highlights":
         resolve, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
@@ -91,6 +93,18 @@ def _resolve(matrix: IntensityMatrix, fit: Factorisation, target: np.ndarray, va
         if diffuse is not None:
             resolve, source = gbr_matrix(0.0, 0.0, 1.0 / diffuse), "diffuse maxima"
         b, lights, gbr = b @ resolve, np.linalg.solve(resolve, lights), gbr @ resolve
+    found = support_plane(b[fitted])
+    plane = None
+    if found is not None:  # its members over all valid pixels (unfitted ones are not in it)
+        members = np.zeros(len(b), bool)
+        members[np.flatnonzero(fitted)[found.members]] = True
+        plane = Plane(found.normal, found.share, members)
+    candidates = {"network": from_prior, source or "network": b}
+    if plane is not None and plane.share >= PLANE_SHARE:  # scored, not used (frame.py says why)
+        candidates["support plane"] = b @ plane_gbr(plane.normal)
+    stats["frame"] = {"chosen": source or "network", "plane_share": plane.share if plane is not None else 0.0,
+                      "candidates": {name: frame_scores(value, target, valid, fitted_map, plane)
+                                     for name, value in candidates.items()}}
     scale = float(1.0 / resolve[2, 2])
     normals = np.where(fitted[:, None], unit(b), target)
     change = np.degrees(np.arccos(np.clip(np.sum(normals * target, axis=1), -1.0, 1.0)))
