@@ -266,3 +266,25 @@ def test_an_ambient_light_is_measured_and_removed_rank_4():
     assert dark.statistics["rank"] == 3 and "< " in dark.statistics["rank_reason"]
     with pytest.raises(ValueError, match="rank"):
         uncalibrated_ps(lit, scene.mask, prior, rank=5)
+
+
+def test_an_ambient_photograph_is_subtracted_before_the_fit():
+    """With the light-off photograph given, the stage sees the moving light alone again: the normals of the
+    images without ambient; its clipped values are left out, and a photo of another size is refused."""
+    scene = render_blob(size=64, num_lights=16, seed=0)
+    prior = _noisy(scene.normals, scene.mask, 8.0, flatten=1.4)
+    photo = (0.3 * _blob_albedo(scene) / _blob_albedo(scene)[scene.mask].max() * scene.mask[..., None])
+    photo = photo.astype(np.float32)
+    lit = np.clip(scene.images + photo[None], 0, 1).astype(np.float32)
+    dark = uncalibrated_ps(scene.images, scene.mask, prior, rank=3)
+    given = uncalibrated_ps(lit, scene.mask, prior, rank=3, ambient_photo=photo)
+    without = uncalibrated_ps(lit, scene.mask, prior, rank=3)
+    errors = [mean_angular_error(r.normals, scene.normals, scene.mask) for r in (dark, given, without)]
+    assert given.statistics["ambient_photo"] and not without.statistics["ambient_photo"]
+    assert abs(errors[1] - errors[0]) < 0.5 < errors[2] - errors[0]  # 4.26 and 6.94 against 4.22 measured
+    clipped = photo.copy()
+    clipped[20:30, 20:30] = lit.max()  # a window in the photo at the clipping level: those values unreadable
+    window = uncalibrated_ps(lit, scene.mask, prior, rank=3, ambient_photo=clipped, mode="on")
+    assert window.applied and not window.fitted[22:28, 22:28].any()
+    with pytest.raises(ValueError, match="ambient photo"):
+        uncalibrated_ps(lit, scene.mask, prior, ambient_photo=photo[:-1])

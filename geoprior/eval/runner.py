@@ -132,12 +132,15 @@ def _protocol(obj: PSObject, protocol: ProtocolChoice) -> Literal["mask", "gt_va
 
 def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = None, k: int | None = None,
                seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None,
-               shading: ShadingChoice | None = None, refine_shading: bool = False) -> ObjectResult:
+               shading: ShadingChoice | None = None, refine_shading: bool = False,
+               ambient_photo: np.ndarray | None = None) -> ObjectResult:
     """Run ``method`` on ``obj`` with K = ``k`` images (None: all) and score it if the object has GT.
     ``prior``: the :class:`~geoprior.eval.priors.PriorBaseline` of the "vggt-depth" / "moge-normal" methods.
     ``shading`` (GeoUniPS only; None: "auto"): the uncalibrated stage on GeoUniPS's normals
     (:func:`geoprior.shading.uncalibrated_ps`), "auto" where the fit says the images support it, "on" regardless,
-    "off" not at all; ``refine_shading=True`` means "on". ``result.refinement`` says what ran and why."""
+    "off" not at all; ``refine_shading=True`` means "on". ``result.refinement`` says what ran and why.
+    ``ambient_photo`` [H, W, 3] (same scale as ``obj.images``): the scene with the moving light off, subtracted
+    by the stage (the network sees the images as they are)."""
     start = time.perf_counter()
     prediction = refinement = None
     shading = shading_mode(method, shading, refine_shading)
@@ -147,7 +150,7 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
         prediction = predictor.predict(native_images(obj), obj.mask, seed=seed, max_images=k)
         normals, mask, indices = prediction.normals, prediction.mask, prediction.indices
         if shading != "off":
-            refinement = uncalibrated_ps(obj.images[indices], mask, normals, mode=shading)
+            refinement = uncalibrated_ps(obj.images[indices], mask, normals, mode=shading, ambient_photo=ambient_photo)
             normals = refinement.normals
     elif method == "woodham":
         if obj.light_dirs is None:

@@ -6,13 +6,14 @@ current one (:func:`object_identity`: the settings and :func:`~geoprior.io.objec
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
 from .objects import input_fingerprint
 
-__all__ = ["finished_record", "object_identity", "setting_differences"]
+__all__ = ["file_identity", "finished_record", "object_identity", "setting_differences"]
 
 _ABSENT = "<absent>"
 
@@ -23,6 +24,12 @@ def setting_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[
     keys = sorted(set(saved) | set(current))
     return [f"{key}: {saved.get(key, _ABSENT)!r} -> {current.get(key, _ABSENT)!r}" for key in keys
             if saved.get(key, _ABSENT) != current.get(key, _ABSENT)]
+
+
+def file_identity(path: Path) -> dict[str, str]:
+    """A side input's identity (e.g. ``--ambient``'s photograph): its resolved path and the sha256 of its bytes."""
+    path = Path(path)
+    return {"path": str(path.resolve()), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
 
 
 def object_identity(settings: dict[str, Any], folder: Path) -> dict[str, Any]:

@@ -47,17 +47,25 @@ def _saturation_level(images: np.ndarray) -> float:
 
 
 def intensity_matrix(images: np.ndarray, pixels: np.ndarray, *, dark: float = 0.02,
-                     min_lit_fraction: float = 0.05) -> IntensityMatrix:
+                     min_lit_fraction: float = 0.05, ambient_photo: np.ndarray | None = None) -> IntensityMatrix:
     """Grey intensities of ``pixels`` [H, W] bool from ``images`` [K, H, W, 3] or [K, H, W] (linear, any type).
 
     A value is usable when finite, lit (above ``dark`` x its image's 99th percentile) and below the clipping
     level in every channel (saturated values say nothing about the shading). An image is used when at least
-    ``min_lit_fraction`` of its values are usable.
+    ``min_lit_fraction`` of its values are usable. ``ambient_photo`` [H, W, 3] / [H, W] (the scene with the
+    moving light off, same type and scale as the images) is subtracted from every image first; where it is at
+    the clipping level itself, the values are unreadable.
     """
     values = images[:, pixels]  # [K, P, 3] or [K, P]
     level = _saturation_level(images)
     raw = values.astype(np.float64)
     clipped = raw >= 0.998 * level if level > 0 else np.zeros(raw.shape, bool)
+    if ambient_photo is not None:
+        if ambient_photo.shape != images.shape[1:]:
+            raise ValueError(f"ambient photo {ambient_photo.shape} does not match the images {images.shape[1:]}")
+        off = ambient_photo[pixels].astype(np.float64)  # [P, 3] or [P]
+        clipped = clipped | (off >= 0.998 * level)[None] if level > 0 else clipped
+        raw = raw - off[None]
     if raw.ndim == 3:
         clipped = clipped.any(axis=2)
         grey = raw @ RGB2GRAY_WEIGHTS

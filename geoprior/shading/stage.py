@@ -186,7 +186,8 @@ def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights:
 def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
                     mode: Literal["auto", "on"] = "auto", depth_scale: Literal["prior", "highlights"] = "highlights",
                     max_highlight_error_deg: float = 3.0, dark: float = 0.02,
-                    rank: Literal["auto", 3, 4] = "auto") -> UncalibratedResult:
+                    rank: Literal["auto", 3, 4] = "auto", ambient_photo: np.ndarray | None = None
+                    ) -> UncalibratedResult:
     """Uncalibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
 
@@ -200,6 +201,9 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4 when the ambient part is at
     least :data:`AMBIENT_SHARE` of the images
     (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"`` [K], ``"ambient"`` [K] in the lights' units).
+    ambient_photo [H, W, 3] / [H, W]: a photograph with the moving light off, subtracted from every image first
+    (same type and scale; where it or an image is clipped the value is left out); rank "auto" then still checks
+    what ambient is left.
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
     prior = np.asarray(prior, dtype=np.float64)
@@ -222,7 +226,8 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         return keep(f"needs at least {MIN_IMAGES} images, got {num}")
     if valid.sum() < MIN_PIXELS:
         return keep(f"needs at least {MIN_PIXELS} object pixels with a prior normal, got {int(valid.sum())}")
-    matrix = intensity_matrix(images, valid, dark=dark)
+    off = None if ambient_photo is None else np.asarray(ambient_photo)
+    matrix = intensity_matrix(images, valid, dark=dark, ambient_photo=off)
     if matrix.images.sum() < MIN_IMAGES:
         return keep(f"only {int(matrix.images.sum())} of {num} images have enough lit, unsaturated values "
                     f"(needs {MIN_IMAGES})", {"saturated_fraction": matrix.saturated_fraction})
@@ -241,7 +246,7 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         best.stats.update(lambertian_residual_direct=best.stats["lambertian_residual"],
                           lambertian_residual=left / max(float(np.abs(original.intensity[rows][:, used]).sum()),
                                                          1e-12))
-    stats = {**best.stats, "rank": chosen, "rank_reason": rank_reason,
+    stats = {**best.stats, "rank": chosen, "rank_reason": rank_reason, "ambient_photo": off is not None,
              "ambient_share": [float(v) for v in ambient.share] if ambient is not None else None,
              "ambient_explained_gain": ambient.explained_gain if ambient is not None else None}
     if best.reason is not None:
@@ -259,7 +264,8 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         size = np.linalg.norm(b[fitted], axis=1)
         ambient_light = ambient.ambient * float(np.median(ambient.image[fitted] / np.maximum(size, 1e-12)))
     stats["ambient"] = [float(v) for v in ambient_light]
-    albedo[valid] = _albedo(images, valid, normals, lights, fit.inliers & fit.images, ambient_light)
+    direct = images if off is None else images.astype(np.float32) - off[None].astype(np.float32)
+    albedo[valid] = _albedo(direct, valid, normals, lights, fit.inliers & fit.images, ambient_light)
     resolved = lights.T.astype(np.float32)
     resolved[~fit.images] = np.nan
     return UncalibratedResult(out, valid, albedo, resolved, fitted_map, True, decision.reason, stats)
