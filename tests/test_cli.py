@@ -324,6 +324,30 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
     assert int(lp[0]) == len(found) == len(lp) - 1
 
 
+def test_predict_ambient_photograph_is_subtracted_and_recorded(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """--ambient FILE: the light-off photograph is part of the result's identity and the stage says it used it;
+    one of another size fails that object with the reason."""
+    from geoprior.render.blob import BlobScene, render_blob, write_diligent
+
+    scene = render_blob(size=48, num_lights=16, seed=1)
+    photo = (0.2 * scene.mask[..., None] * np.ones(3)).astype(np.float32)
+    lit = BlobScene(np.clip(scene.images + photo[None], 0, 1).astype(np.float32), scene.normals, scene.mask,
+                    scene.light_dirs, scene.light_intensities)
+    folder = write_diligent(lit, tmp_path / "blobPNG")
+    cv2.imwrite(str(tmp_path / "off.png"), np.rint(photo[..., ::-1] * 65535).astype(np.uint16))
+    status, _, stderr = run_cli(capsys, "predict", folder, "-o", tmp_path / "out", "--ambient", tmp_path / "off.png",
+                                *FAST, "--random-weights")
+    assert status == 0, stderr
+    record = json.loads((tmp_path / "out" / "blobPNG" / "result.json").read_text())
+    assert record["settings"]["ambient"]["path"] == str((tmp_path / "off.png").resolve())
+    assert len(record["settings"]["ambient"]["sha256"]) == 64 and record["shading"]["statistics"]["ambient_photo"]
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((40, 40, 3), 9, np.uint16))
+    status, _, stderr = run_cli(capsys, "predict", folder, "-o", tmp_path / "out2", "--ambient",
+                                tmp_path / "small.png", *FAST, "--random-weights")
+    assert status == 1 and "ambient photo" in stderr
+
+
 def read_mask_png(out: Path) -> np.ndarray:
     return cv2.imread(str(out / "blobPNG" / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
 

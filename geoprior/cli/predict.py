@@ -22,8 +22,8 @@ from geoprior.distributed import gather_all, shard, teardown
 from geoprior.errors import UsageError
 from geoprior.eval.runner import find_objects, run_object
 from geoprior.io.atomic import atomic_write_text, commit_folder, staging_folder
-from geoprior.io.identity import finished_record, object_identity
-from geoprior.io.images import write_error_map, write_tiled_preview
+from geoprior.io.identity import file_identity, finished_record, object_identity
+from geoprior.io.images import read_image, write_error_map, write_tiled_preview
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
 from geoprior.io.lights import write_lights_json, write_lp
 from geoprior.io.objects import PSObject, read_object
@@ -84,7 +84,8 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
             "frame": layout_frame(args.layout, args.frame), "layout": args.layout,
-            "shading": shading_mode_of(args), **source}
+            "shading": shading_mode_of(args), **source,
+            **({"ambient": file_identity(args.ambient)} if args.ambient is not None else {})}
 
 
 def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -153,8 +154,9 @@ def _write_object(folder: Path, out: Path, args: argparse.Namespace, predictor: 
             return done, True
         replace = True  # ours, with a file missing: redo it
     obj = read_object(folder)
+    ambient = read_image(args.ambient, allow_black=True).pixels if args.ambient is not None else None  # light off
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
-                        protocol=args.protocol, shading=shading_mode_of(args))
+                        protocol=args.protocol, shading=shading_mode_of(args), ambient_photo=ambient)
     stage = result.refinement
     albedo = stage.albedo if stage is not None else None  # None unless the stage applied
     with staging_folder(dest) as tmp:
@@ -314,6 +316,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     shading_option(p)
     p.add_argument("--refine-shading", action="store_true",
                    help="the same as --shading on (kept for older scripts)")
+    p.add_argument("--ambient", type=Path, default=None, metavar="FILE",
+                   help="a photograph of the scene with the moving light off (same camera and exposure): subtracted "
+                        "from every image before the shading stage; recorded in result.json")
     p.add_argument("--frame", choices=("diligent", "opengl", "opencv"), default=None,
                    help="camera frame of the normals and meshes written (default: the layout's; diligent = opengl: "
                         "x right, y up, z toward the camera; opencv: x right, y down, z forward)")
