@@ -162,6 +162,13 @@ def main() -> None:
             if sel:
                 print(f"| {alpha:g} | {'all' if seed is None else seed} | {np.mean([r['network'] for r in sel]):.2f} "
                       f"| {np.mean([r['default'] for r in sel]):.2f} | {sum(r['applied'] for r in sel)}/{len(sel)} |")
+    print("\n| alpha | runs applied | light direction error, mean (°) | intensity error, mean |")
+    print("|---:|---:|---:|---:|")
+    for alpha in alphas:
+        sel = [r for r in rows if r["alpha"] == alpha and r["applied"]]
+        if sel:
+            print(f"| {alpha:g} | {len(sel)} | {np.mean([r['light_direction_deg'] for r in sel]):.2f} "
+                  f"| {np.mean([r['light_intensity_error'] for r in sel]):.3f} |")
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
 
