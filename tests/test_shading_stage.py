@@ -246,8 +246,8 @@ def test_lambertian_residual_and_its_bound_in_the_auto_rule():
 
 def test_an_ambient_light_is_measured_and_removed_rank_4():
     """A uniform ambient (albedo x a constant added to every image, as much as the mean image) makes the images
-    rank 4: the ambient model finds its share, removes it and does better than rank 3; without ambient auto
-    keeps rank 3. (On this render auto's gap rule keeps rank 3: gap 16.7 with the ambient removed, 40.7 without.)"""
+    rank 4: the ambient model finds its share, removes it and does better than rank 3; auto takes it, and
+    without ambient keeps rank 3."""
     scene = render_blob(size=96, num_lights=16, seed=0)
     albedo = _blob_albedo(scene)
     prior = _noisy(scene.normals, scene.mask, 8.0, flatten=1.4)
@@ -256,12 +256,13 @@ def test_an_ambient_light_is_measured_and_removed_rank_4():
     truth = (scale * albedo[scene.mask]).sum() / lit[:, scene.mask].sum((1, 2))  # ambient share per image
     rank4, rank3 = uncalibrated_ps(lit, scene.mask, prior, rank=4), uncalibrated_ps(lit, scene.mask, prior, rank=3)
     assert rank4.statistics["rank"] == 4 and rank3.statistics["rank"] == 3
-    assert abs(np.mean(rank4.statistics["ambient_share"]) - truth.mean()) < 0.05  # 0.510 for 0.502 measured
+    assert abs(np.mean(rank4.statistics["ambient_share"]) - truth.mean()) < 0.05  # 0.533 for 0.502 measured
     error, error3 = (mean_angular_error(r.normals, scene.normals, scene.mask) for r in (rank4, rank3))
-    assert rank4.applied and error < 0.75 * error3  # 5.3 against 8.4 measured
+    assert rank4.applied and error < 0.75 * error3  # 4.4 against 8.4 measured
     assert np.all(np.asarray(rank4.statistics["ambient"]) > 0)
     auto = uncalibrated_ps(lit, scene.mask, prior)
-    assert auto.statistics["rank"] in (3, 4) and "ambient share 0.5" in auto.statistics["rank_reason"]
+    assert auto.statistics["rank"] == 4 and auto.statistics["rank_reason"].startswith("rank 4: ambient share 0.5")
+    assert mean_angular_error(auto.normals, scene.normals, scene.mask) == pytest.approx(error)
     dark = uncalibrated_ps(scene.images, scene.mask, prior)  # no ambient: rank 3, as before
     assert dark.statistics["rank"] == 3 and "< " in dark.statistics["rank_reason"]
     with pytest.raises(ValueError, match="rank"):

@@ -28,10 +28,11 @@ MIN_IMAGES = 6
 #: Fewer fitted object pixels than this cannot fix the 3 x 3 ambiguity.
 MIN_PIXELS = 64
 #: rank "auto" fits the ambient model (rank 4) when the ambient part it finds is at least this share of the
-#: images' brightness (mean over the images). Found on DiLiGenT's dark-room captures: -0.2-0.03 but one draw of
-#: reading, 0.18; with as much ambient as direct light added (true share 0.5-0.6): ball 0.52-0.62, cat 0.31-0.41,
-#: reading -0.03-0.11 (benchmarks/ambient_real.py, three objects; docs/demo_model.md).
-AMBIENT_SHARE = 0.2
+#: images' brightness (mean over the images). Found on DiLiGenT's dark-room captures (K = 16, seeds 0-2):
+#: -0.33 to -0.01; with as much ambient as direct light added (0.22-0.59 added): ball 0.52-0.62, cat 0.20-0.31,
+#: reading -0.11-0.09; with three times as much (0.41-0.81): ball 0.76-0.84, cat 0.39-0.48, reading -0.11-0.19
+#: (benchmarks/ambient_real.py, three objects; docs/demo_model.md).
+AMBIENT_SHARE = 0.1
 
 
 def _choose_rank(rank: str | int, fit: AmbientFit | None) -> tuple[int, str]:
