@@ -20,6 +20,7 @@ from geoprior.shading.factor import Factorisation, IntensityMatrix, factorise, i
 from geoprior.shading.frame import PLANE_SHARE, Plane, frame_scores, plane_gbr, support_plane
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.shading.ldr import ldr_depth_scale
+from geoprior.shading.near import light_variation
 
 __all__ = ["AMBIENT_SHARE", "MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
 
@@ -106,6 +107,10 @@ def _resolve(matrix: IntensityMatrix, fit: Factorisation, target: np.ndarray, va
     stats["frame"] = {"chosen": source or "network", "plane_share": plane.share if plane is not None else 0.0,
                       "candidates": {name: frame_scores(value, target, valid, fitted_map, plane)
                                      for name, value in candidates.items()}}
+    rows, columns = np.nonzero(valid)
+    positions = np.stack([columns, -rows], axis=1)[fitted].astype(np.float64)  # x right, y up
+    stats.update(light_variation(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                 fit.inliers[fitted][:, fit.images], positions))
     scale = float(1.0 / resolve[2, 2])
     normals = np.where(fitted[:, None], unit(b), target)
     change = np.degrees(np.arccos(np.clip(np.sum(normals * target, axis=1), -1.0, 1.0)))

@@ -1,0 +1,31 @@
+"""Near lights: a lamp close to the object is detected (its light varies across the object), a distant one not."""
+import numpy as np
+
+from geoprior.render.blob import render_blob
+from geoprior.shading import uncalibrated_ps
+from geoprior.shading.factor import unit
+
+
+def _near_images(scene, distance):
+    """The blob lit by point lights at ``distance`` (object radii) along its light directions, inverse square."""
+    size = scene.mask.shape[0]
+    y, x = np.mgrid[1:-1:size * 1j, -1:1:size * 1j]
+    points = np.stack([x, y, np.zeros_like(x)], -1)
+    images = []
+    for direction in scene.light_dirs:
+        towards = direction * distance - points
+        length = np.linalg.norm(towards, axis=-1, keepdims=True)
+        light = towards / length * (distance / length) ** 2
+        images.append(0.5 * np.clip(np.sum(scene.normals * light, -1), 0, None) * scene.mask)
+    return np.stack(images).astype(np.float32)
+
+
+def test_a_near_lamp_is_detected_and_a_distant_one_is_not():
+    scene = render_blob(size=96, num_lights=16, seed=0)
+    rng = np.random.default_rng(0)
+    prior = np.where(scene.mask[..., None], unit(scene.normals * np.array([1, 1, 1.4])
+                                                + 0.1 * rng.standard_normal(scene.normals.shape)), 0)
+    near = uncalibrated_ps(_near_images(scene, 2.0), scene.mask, prior, mode="on").statistics
+    far = uncalibrated_ps(_near_images(scene, 50.0), scene.mask, prior, mode="on").statistics
+    assert near["near_light"] and not far["near_light"] and near["quarters"] == far["quarters"] == 4
+    assert near["light_strength_variation"] > 3 * far["light_strength_variation"]  # 0.25 against 0.013 measured
