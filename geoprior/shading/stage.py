@@ -132,7 +132,9 @@ class UncalibratedResult:
     fitted from the images (>= 3 inlier values); applied: the normals are the stage's; reason: why (or why
     not); statistics: the figures the decision read (see :func:`geoprior.shading.decide.decide`) and the fit's
     (inlier_fraction, depth_scale and depth_scale_from, gbr (mu, nu, lambda), highlight_error_deg, change_deg
-    from the prior, images_used)."""
+    from the prior, images_used; rank, rank_reason, ambient_share [K], ambient [K] (lights' units, when applied),
+    ambient_photo; frame: the candidate frames' scores (:mod:`.frame`); light_direction_variation_deg,
+    light_strength_variation, near_light (:mod:`.near`))."""
 
     normals: np.ndarray
     mask: np.ndarray
