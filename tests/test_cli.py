@@ -298,7 +298,8 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
     error down, writes the albedo it recovered, and result.json says what ran and why."""
     from geoprior.render.blob import render_blob, write_diligent
 
-    folder = write_diligent(render_blob(size=48, num_lights=16, seed=1), tmp_path / "blobPNG")  # lights for Woodham
+    scene = render_blob(size=48, num_lights=16, seed=1)
+    folder = write_diligent(scene, tmp_path / "blobPNG")  # lights for Woodham
     maes, records = {}, {}
     for label, flag in (("off", ["--shading", "off"]), ("auto", []), ("on", ["--refine-shading"])):
         out = tmp_path / label
@@ -308,6 +309,7 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
         assert record["settings"]["shading"] == label and record["shading"]["mode"] == label
         maes[label] = record["mae_deg"]
         assert ("albedo.png" in record["outputs"]) is (label != "off")
+        assert ("lights.json" in record["outputs"] and "lights.lp" in record["outputs"]) is (label != "off")
     assert records["off"]["shading"] == {"mode": "off", "applied": False, "reason": "shading off"}
     auto = records["auto"]["shading"]
     assert auto["applied"] and auto["reason"]
@@ -316,6 +318,38 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
     assert albedo is not None and albedo.shape[:2] == (48, 48) and albedo[~read_mask_png(tmp_path / "auto")].max() == 0
     assert maes["on"] == pytest.approx(maes["auto"])  # auto applied it: the same normals
     assert maes["auto"] < 8.0 < maes["off"]  # measured 5.53 against 12.81
+    lights = json.loads((tmp_path / "auto" / "blobPNG" / "lights.json").read_text())["images"]
+    found = {row["file"]: row["direction"] for row in lights if row["direction"] is not None}
+    truth = dict(zip(records["auto"]["images"], records["auto"]["indices"]))
+    angles = [np.degrees(np.arccos(np.clip(np.dot(found[name], scene.light_dirs[truth[name]]), -1, 1)))
+              for name in found]
+    assert len(found) >= 12 and np.mean(angles) < 10.0  # the stage's lights, no lights given
+    lp = (tmp_path / "auto" / "blobPNG" / "lights.lp").read_text().splitlines()
+    assert int(lp[0]) == len(found) == len(lp) - 1
+
+
+def test_predict_ambient_photograph_is_subtracted_and_recorded(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """--ambient FILE: the light-off photograph is part of the result's identity and the stage says it used it;
+    one of another size fails that object with the reason."""
+    from geoprior.render.blob import BlobScene, render_blob, write_diligent
+
+    scene = render_blob(size=48, num_lights=16, seed=1)
+    photo = (0.2 * scene.mask[..., None] * np.ones(3)).astype(np.float32)
+    lit = BlobScene(np.clip(scene.images + photo[None], 0, 1).astype(np.float32), scene.normals, scene.mask,
+                    scene.light_dirs, scene.light_intensities)
+    folder = write_diligent(lit, tmp_path / "blobPNG")
+    cv2.imwrite(str(tmp_path / "off.png"), np.rint(photo[..., ::-1] * 65535).astype(np.uint16))
+    status, _, stderr = run_cli(capsys, "predict", folder, "-o", tmp_path / "out", "--ambient", tmp_path / "off.png",
+                                *FAST, "--random-weights")
+    assert status == 0, stderr
+    record = json.loads((tmp_path / "out" / "blobPNG" / "result.json").read_text())
+    assert record["settings"]["ambient"]["path"] == str((tmp_path / "off.png").resolve())
+    assert len(record["settings"]["ambient"]["sha256"]) == 64 and record["shading"]["statistics"]["ambient_photo"]
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((40, 40, 3), 9, np.uint16))
+    status, _, stderr = run_cli(capsys, "predict", folder, "-o", tmp_path / "out2", "--ambient",
+                                tmp_path / "small.png", *FAST, "--random-weights")
+    assert status == 1 and "ambient photo" in stderr
 
 
 def read_mask_png(out: Path) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Reading calibrated lights (geoprior.io.lights): RTI .lp, AliceVision's lights JSON, DiLiGenT's text files.
+"""Light files (geoprior.io.lights), read and written: RTI .lp, AliceVision's lights JSON, DiLiGenT's text files.
 
 Each file is written here the way its tool writes or reads it (the file and function named at each test), and the
 directions must come back in geoprior's frame (x right, y up, z toward the camera).
@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import LIGHTS, write_sphere_object
 
-from geoprior.io.lights import lights_for_object, match_lights, read_lights
+from geoprior.io.lights import lights_for_object, lights_record, match_lights, read_lights, write_lights_json, write_lp
 from geoprior.io.objects import read_object
-from tests.helpers import LIGHTS, write_sphere_object
 
 DIRS = LIGHTS[:4] / np.linalg.norm(LIGHTS[:4], axis=1, keepdims=True)
 
@@ -120,3 +120,47 @@ def test_diligent_text_with_intensities_beside_and_lights_object(tmp_path: Path)
         lights_for_object(bare, "object")
     with pytest.raises(FileNotFoundError, match="no such lights file"):
         read_lights(tmp_path / "missing.lp")
+
+
+def _lights() -> np.ndarray:
+    directions = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [np.nan, np.nan, np.nan], [0.0, -0.6, 0.8]])
+    return directions * np.array([[2.0], [1.0], [1.0], [3.0]])  # strengths 2, 1, -, 3: mean 2
+
+
+def test_lights_json_directions_intensities_and_frame(tmp_path: Path) -> None:
+    names = ["a.png", "b.png", "c.png", "d.png"]
+    path = write_lights_json(tmp_path / "lights.json", _lights(), names, ambient=np.array([1.0, 1.0, 1.0, 0.5]))
+    record = json.loads(path.read_text())
+    rows = record["images"]
+    assert [r["file"] for r in rows] == names and record["frame"] == "diligent"
+    assert rows[0]["intensity"] == pytest.approx(1.0) and rows[1]["intensity"] == pytest.approx(0.5)
+    assert rows[2]["direction"] is None and rows[2]["intensity"] is None and rows[3]["ambient"] == pytest.approx(0.25)
+    np.testing.assert_allclose(rows[1]["direction"], [0.6, 0.0, 0.8])
+    opencv = lights_record(_lights(), names, frame="opencv")["images"]
+    np.testing.assert_allclose(opencv[3]["direction"], [0.0, 0.6, -0.8])  # (x, -y, -z)
+    with pytest.raises(FileExistsError):
+        write_lights_json(tmp_path / "lights.json", _lights(), names)
+    with pytest.raises(ValueError, match="one name per row"):
+        lights_record(_lights(), names[:3])
+
+
+def test_lp_file_lists_the_images_with_a_light(tmp_path: Path) -> None:
+    names = ["a.png", "b.png", "c.png", "d.png"]
+    lines = write_lp(tmp_path / "lights.lp", _lights(), names).read_text().splitlines()
+    assert lines[0] == "3" and len(lines) == 4
+    name, *xyz = lines[2].split()
+    assert name == "b.png" and np.allclose([float(v) for v in xyz], [0.6, 0.0, 0.8])
+    assert lines[3].startswith("d.png ") and np.isclose(np.linalg.norm([float(v) for v in lines[3].split()[1:]]), 1)
+    with pytest.raises(ValueError, match="white space"):
+        write_lp(tmp_path / "other.lp", _lights(), ["a b.png", "b.png", "c.png", "d.png"])
+
+
+def test_lp_written_is_read_back_as_it_was(tmp_path: Path) -> None:
+    """The writer and the reader of .lp files agree: the lights the stage writes are the lights --lights reads."""
+    names = ["a.png", "b.png", "c.png", "d.png"]
+    write_lp(tmp_path / "out.lp", _lights(), names)
+    lit = [0, 1, 3]
+    read = read_lights(tmp_path / "out.lp")
+    directions, _ = match_lights(read, [tmp_path / names[k] for k in lit])
+    expected = _lights()[lit] / np.linalg.norm(_lights()[lit], axis=1, keepdims=True)
+    np.testing.assert_allclose(directions, expected, atol=1e-6)

@@ -242,3 +242,50 @@ def test_lambertian_residual_and_its_bound_in_the_auto_rule():
     assert decide({**passing, "lambertian_residual": bound - 0.01}).apply
     rejected = decide({**passing, "lambertian_residual": bound + 0.01})
     assert not rejected.apply and "unexplained" in rejected.reason
+
+
+def test_an_ambient_light_is_measured_and_removed_rank_4():
+    """A uniform ambient (albedo x a constant added to every image, as much as the mean image) makes the images
+    rank 4: the ambient model finds its share, removes it and does better than rank 3; auto takes it, and
+    without ambient keeps rank 3."""
+    scene = render_blob(size=96, num_lights=16, seed=0)
+    albedo = _blob_albedo(scene)
+    prior = _noisy(scene.normals, scene.mask, 8.0, flatten=1.4)
+    scale = scene.images.mean(0)[scene.mask].mean() / albedo[scene.mask].mean()
+    lit = (scene.images + scale * albedo[None]).astype(np.float32)
+    truth = (scale * albedo[scene.mask]).sum() / lit[:, scene.mask].sum((1, 2))  # ambient share per image
+    rank4, rank3 = uncalibrated_ps(lit, scene.mask, prior, rank=4), uncalibrated_ps(lit, scene.mask, prior, rank=3)
+    assert rank4.statistics["rank"] == 4 and rank3.statistics["rank"] == 3
+    assert abs(np.mean(rank4.statistics["ambient_share"]) - truth.mean()) < 0.05  # 0.533 for 0.502 measured
+    error, error3 = (mean_angular_error(r.normals, scene.normals, scene.mask) for r in (rank4, rank3))
+    assert rank4.applied and error < 0.75 * error3  # 4.4 against 8.4 measured
+    assert np.all(np.asarray(rank4.statistics["ambient"]) > 0)
+    auto = uncalibrated_ps(lit, scene.mask, prior)
+    assert auto.statistics["rank"] == 4 and auto.statistics["rank_reason"].startswith("rank 4: ambient share 0.5")
+    assert mean_angular_error(auto.normals, scene.normals, scene.mask) == pytest.approx(error)
+    dark = uncalibrated_ps(scene.images, scene.mask, prior)  # no ambient: rank 3, as before
+    assert dark.statistics["rank"] == 3 and "< " in dark.statistics["rank_reason"]
+    with pytest.raises(ValueError, match="rank"):
+        uncalibrated_ps(lit, scene.mask, prior, rank=5)
+
+
+def test_an_ambient_photograph_is_subtracted_before_the_fit():
+    """With the light-off photograph given, the stage sees the moving light alone again: the normals of the
+    images without ambient; its clipped values are left out, and a photo of another size is refused."""
+    scene = render_blob(size=64, num_lights=16, seed=0)
+    prior = _noisy(scene.normals, scene.mask, 8.0, flatten=1.4)
+    photo = (0.3 * _blob_albedo(scene) / _blob_albedo(scene)[scene.mask].max() * scene.mask[..., None])
+    photo = photo.astype(np.float32)
+    lit = np.clip(scene.images + photo[None], 0, 1).astype(np.float32)
+    dark = uncalibrated_ps(scene.images, scene.mask, prior, rank=3)
+    given = uncalibrated_ps(lit, scene.mask, prior, rank=3, ambient_photo=photo)
+    without = uncalibrated_ps(lit, scene.mask, prior, rank=3)
+    errors = [mean_angular_error(r.normals, scene.normals, scene.mask) for r in (dark, given, without)]
+    assert given.statistics["ambient_photo"] and not without.statistics["ambient_photo"]
+    assert abs(errors[1] - errors[0]) < 0.5 < errors[2] - errors[0]  # 4.26 and 6.94 against 4.22 measured
+    clipped = photo.copy()
+    clipped[20:30, 20:30] = lit.max()  # a window in the photo at the clipping level: those values unreadable
+    window = uncalibrated_ps(lit, scene.mask, prior, rank=3, ambient_photo=clipped, mode="on")
+    assert window.applied and not window.fitted[22:28, 22:28].any()
+    with pytest.raises(ValueError, match="ambient photo"):
+        uncalibrated_ps(lit, scene.mask, prior, ambient_photo=photo[:-1])

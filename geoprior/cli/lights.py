@@ -15,21 +15,11 @@ import numpy as np
 
 from geoprior.errors import UsageError
 from geoprior.io.images import read_mask
+from geoprior.io.lights import write_lp
 from geoprior.io.objects import read_object
 from geoprior.shading.chrome_ball import chrome_ball_lights
 
-from .common import write_text_atomic
-
 __all__ = ["register"]
-
-
-def _lp_text(names: list[str], directions: np.ndarray) -> str:
-    """An ``.lp`` file: the count, then ``name x y z`` per light (names must hold no white space)."""
-    spaced = [name for name in names if any(c.isspace() for c in name)]
-    if spaced:
-        raise UsageError(f"an .lp file cannot name images with spaces in their names: {', '.join(spaced[:4])}")
-    rows = [f"{name} {x:.6f} {y:.6f} {z:.6f}" for name, (x, y, z) in zip(names, directions)]
-    return "\n".join([str(len(rows)), *rows]) + "\n"
 
 
 def _cmd_lights(args: argparse.Namespace) -> int:
@@ -47,7 +37,10 @@ def _cmd_lights(args: argparse.Namespace) -> int:
                          f"{folder} are {obj.size[1]} x {obj.size[0]}")
     names = [Path(os.path.relpath(obj.files[k], folder)).as_posix() for k in keep]
     directions, highlights = chrome_ball_lights(obj.images[keep], mask, names=names)
-    write_text_atomic(output, _lp_text(names, directions), args.overwrite)
+    try:
+        write_lp(output, np.asarray(directions), names, overwrite=args.overwrite)  # one writer of .lp files
+    except ValueError as err:
+        raise UsageError(f"{output}: {err}") from None
     for name, found in zip(names, highlights):
         elevation = np.degrees(np.arcsin(np.clip(found.direction[2], -1.0, 1.0)))
         print(f"{name}: light ({found.direction[0]:+.4f}, {found.direction[1]:+.4f}, {found.direction[2]:+.4f}), "

@@ -24,9 +24,10 @@ from geoprior.errors import UsageError
 from geoprior.eval.capture import check_object
 from geoprior.eval.runner import find_objects, run_object
 from geoprior.io.atomic import atomic_write, atomic_write_text, commit_folder, staging_folder
-from geoprior.io.identity import finished_record, object_identity
-from geoprior.io.images import write_error_map, write_tiled_preview
+from geoprior.io.identity import file_identity, finished_record, object_identity
+from geoprior.io.images import read_image, write_error_map, write_tiled_preview
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
+from geoprior.io.lights import write_lights_json, write_lp
 from geoprior.io.meshroom import MESHROOM_WRITERS
 from geoprior.io.objects import PSObject, files_fingerprint, read_image_files, read_object
 from geoprior.io.ownership import (
@@ -108,7 +109,8 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
             "frame": layout_frame(args.layout, args.frame), "layout": args.layout,
-            "shading": shading_mode_of(args), **lights_setting(args.light_set), **source}
+            "shading": shading_mode_of(args), **lights_setting(args.light_set), **source,
+            **({"ambient": file_identity(args.ambient)} if args.ambient is not None else {})}
 
 
 def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -197,8 +199,10 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
     capture = check_object(obj, select_images(obj.num_images, args.max_images, args.seed))  # before the network
     for finding in capture.findings:
         _logger.warning("%s: capture: %s", name, finding.line())
+    ambient = read_image(args.ambient, allow_black=True).pixels if args.ambient is not None else None  # light off
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
-                        protocol=args.protocol, shading=shading_mode_of(args), lights=args.light_set)
+                        protocol=args.protocol, shading=shading_mode_of(args), lights=args.light_set,
+                        ambient_photo=ambient)
     stage = result.refinement
     albedo = stage.albedo if stage is not None else None  # None unless the stage applied
     with staging_folder(dest) as tmp:
@@ -214,6 +218,12 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
             written.append(write_error_map(tmp / "error.png", result.error, 90.0, mask=result.eval_mask).name)
             written.append(write_error_map(tmp / "error30.png", result.error, 30.0, mask=result.eval_mask).name)
         written.append(write_tiled_preview(tmp / "inputs.png", _preview_stack(obj, result.indices)).name)
+        if stage is not None and stage.applied:  # the stage's lights, in the output's frame
+            names = [obj.files[i].name for i in result.indices] if obj.files else [str(i) for i in result.indices]
+            ambient = np.asarray(stage.statistics.get("ambient", np.zeros(len(names))), dtype=np.float64)
+            written.append(write_lights_json(tmp / "lights.json", stage.lights, names, frame=settings["frame"],
+                                             ambient=ambient).name)
+            written.append(write_lp(tmp / "lights.lp", stage.lights, names, frame=settings["frame"]).name)
         surface_record = _write_surface(tmp, obj, result, args) if args.surface else None
         if surface_record is not None and "error" not in surface_record:
             written += surface_record["outputs"]
@@ -492,6 +502,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lights_option(p)
     p.add_argument("--refine-shading", action="store_true",
                    help="the same as --shading on (kept for older scripts)")
+    p.add_argument("--ambient", type=Path, default=None, metavar="FILE",
+                   help="a photograph of the scene with the moving light off (same camera and exposure): subtracted "
+                        "from every image before the shading stage; recorded in result.json")
     p.add_argument("--frame", choices=("diligent", "opengl", "opencv"), default=None,
                    help="camera frame of the normals and meshes written (default: the layout's; diligent = opengl: "
                         "x right, y up, z toward the camera; opencv: x right, y down, z forward)")

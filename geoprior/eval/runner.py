@@ -137,7 +137,7 @@ def _protocol(obj: PSObject, protocol: ProtocolChoice) -> Literal["mask", "gt_va
 def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = None, k: int | None = None,
                seed: int = 0, protocol: ProtocolChoice = "auto", prior: Any = None,
                shading: ShadingChoice | None = None, refine_shading: bool = False,
-               lights: Lights = None) -> ObjectResult:
+               lights: Lights = None, ambient_photo: np.ndarray | None = None) -> ObjectResult:
     """Run ``method`` on ``obj`` with K = ``k`` images (None: all) and score it if the object has GT.
     ``prior``: the :class:`~geoprior.eval.priors.PriorBaseline` of the "vggt-depth" / "moge-normal" methods.
     ``shading`` (GeoUniPS only; None: "auto"): the uncalibrated stage on GeoUniPS's normals
@@ -145,7 +145,9 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
     "off" not at all; ``refine_shading=True`` means "on". ``result.refinement`` says what ran and why.
     ``lights`` (GeoUniPS and Woodham): calibrated lights, matched to the object's images
     (:func:`geoprior.io.lights.lights_for_object`); with them the stage is the calibrated one
-    (:func:`geoprior.shading.calibrated.calibrated_ps`) and Woodham uses them instead of the object's files."""
+    (:func:`geoprior.shading.calibrated.calibrated_ps`) and Woodham uses them instead of the object's files.
+    ``ambient_photo`` [H, W, 3] (same scale as ``obj.images``): the scene with the moving light off, subtracted
+    by the stage (the network sees the images as they are)."""
     start = time.perf_counter()
     prediction = refinement = None
     shading = shading_mode(method, shading, refine_shading)
@@ -169,7 +171,7 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
                                        mode=shading)
             normals, mask = refinement.normals, refinement.mask
         elif shading != "off":
-            refinement = uncalibrated_ps(obj.images[indices], mask, normals, mode=shading)
+            refinement = uncalibrated_ps(obj.images[indices], mask, normals, mode=shading, ambient_photo=ambient_photo)
             normals = refinement.normals
     elif method == "woodham":
         if obj.light_dirs is None:

@@ -229,6 +229,7 @@ def calibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, light
     shaded = images if intensities is None else images / (intensities[:, None, None, :] if images.ndim == 4
                                                           else intensities[:, None, None])
     albedo = np.zeros((height, width, 3), np.float32)
-    albedo[mask] = _albedo(shaded, mask, normals, directions.T, (weights > 0.5) & fitted[:, None])
+    albedo[mask] = _albedo(shaded, mask, normals, directions.T, (weights > 0.5) & fitted[:, None],
+                           np.zeros(len(directions)))  # no ambient: the lights are calibrated
     albedo[~solved] = 0.0
     return CalibratedResult(out, solved, albedo, lights_out, fitted_map, True, reason, stats)

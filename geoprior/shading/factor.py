@@ -14,7 +14,8 @@ import numpy as np
 
 from geoprior.io.images import RGB2GRAY_WEIGHTS
 
-__all__ = ["Factorisation", "IntensityMatrix", "factorise", "intensity_matrix", "unit"]
+__all__ = ["Factorisation", "IntensityMatrix", "factorise", "intensity_matrix", "solve3", "solve_lights",
+           "solve_normals", "unit"]
 
 
 def unit(x: np.ndarray) -> np.ndarray:
@@ -27,12 +28,14 @@ def unit(x: np.ndarray) -> np.ndarray:
 class IntensityMatrix:
     """intensity [P, K] grey values of the P selected pixels (float64, the stack's 99th lit percentile = 1),
     usable [P, K] bool: lit, finite and not saturated; images [K] bool: images with enough usable values;
-    saturated_fraction: share of values left out as saturated."""
+    saturated_fraction: share of values left out as saturated; readable [P, K] bool: finite and not saturated
+    (None: as usable), so dark values are readable but not usable."""
 
     intensity: np.ndarray
     usable: np.ndarray
     images: np.ndarray
     saturated_fraction: float
+    readable: np.ndarray | None = None
 
 
 def _saturation_level(images: np.ndarray) -> float:
@@ -44,17 +47,25 @@ def _saturation_level(images: np.ndarray) -> float:
 
 
 def intensity_matrix(images: np.ndarray, pixels: np.ndarray, *, dark: float = 0.02,
-                     min_lit_fraction: float = 0.05) -> IntensityMatrix:
+                     min_lit_fraction: float = 0.05, ambient_photo: np.ndarray | None = None) -> IntensityMatrix:
     """Grey intensities of ``pixels`` [H, W] bool from ``images`` [K, H, W, 3] or [K, H, W] (linear, any type).
 
     A value is usable when finite, lit (above ``dark`` x its image's 99th percentile) and below the clipping
     level in every channel (saturated values say nothing about the shading). An image is used when at least
-    ``min_lit_fraction`` of its values are usable.
+    ``min_lit_fraction`` of its values are usable. ``ambient_photo`` [H, W, 3] / [H, W] (the scene with the
+    moving light off, same type and scale as the images) is subtracted from every image first; where it is at
+    the clipping level itself, the values are unreadable.
     """
     values = images[:, pixels]  # [K, P, 3] or [K, P]
     level = _saturation_level(images)
     raw = values.astype(np.float64)
     clipped = raw >= 0.998 * level if level > 0 else np.zeros(raw.shape, bool)
+    if ambient_photo is not None:
+        if ambient_photo.shape != images.shape[1:]:
+            raise ValueError(f"ambient photo {ambient_photo.shape} does not match the images {images.shape[1:]}")
+        off = ambient_photo[pixels].astype(np.float64)  # [P, 3] or [P]
+        clipped = clipped | (off >= 0.998 * level)[None] if level > 0 else clipped
+        raw = raw - off[None]
     if raw.ndim == 3:
         clipped = clipped.any(axis=2)
         grey = raw @ RGB2GRAY_WEIGHTS
@@ -70,7 +81,7 @@ def intensity_matrix(images: np.ndarray, pixels: np.ndarray, *, dark: float = 0.
     intensity = grey / scale if scale > 0 else grey
     used_images = usable.mean(axis=0) >= min_lit_fraction if grey.shape[0] else np.zeros(grey.shape[1], bool)
     return IntensityMatrix(intensity, usable & used_images, used_images, float(clipped.mean()) if clipped.size
-                           else 0.0)
+                           else 0.0, finite & ~clipped)
 
 
 def _outer(x: np.ndarray) -> np.ndarray:
@@ -78,7 +89,7 @@ def _outer(x: np.ndarray) -> np.ndarray:
     return (x[:, :, None] * x[:, None, :]).reshape(len(x), 9)
 
 
-def _solve3(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+def solve3(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """Batched 3 x 3 solves by cofactors (gram [N, 3, 3] symmetric positive semi-definite, rhs [N, 3]);
     several times faster than ``np.linalg.solve`` for many small systems; singular systems give 0."""
     a, b, c = gram[:, 0, 0], gram[:, 0, 1], gram[:, 0, 2]
@@ -102,7 +113,7 @@ def solve_normals(intensity: np.ndarray, weights: np.ndarray, lights: np.ndarray
     """Weighted least squares per pixel: B [P, 3] from I [P, K], W [P, K], L [3, K]."""
     gram = (weights @ _outer(lights.T)).reshape(-1, 3, 3) + 1e-9 * np.eye(3)
     rhs = (weights * intensity) @ lights.T  # [P, 3]
-    return _solve3(gram, rhs)
+    return solve3(gram, rhs)
 
 
 @dataclass(frozen=True)

@@ -14,17 +14,113 @@ from typing import Any, Literal
 
 import numpy as np
 
+from geoprior.shading.ambient import AmbientFit, ambient_fit, remove_ambient
 from geoprior.shading.decide import Decision, decide, lambertian_residual, light_statistics
-from geoprior.shading.factor import factorise, intensity_matrix, unit
+from geoprior.shading.factor import Factorisation, IntensityMatrix, factorise, intensity_matrix, unit
+from geoprior.shading.frame import PLANE_SHARE, Plane, frame_scores, plane_gbr, support_plane
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.shading.ldr import ldr_depth_scale
+from geoprior.shading.near import light_variation
 
-__all__ = ["MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
+__all__ = ["AMBIENT_SHARE", "MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
 
 #: Fewer images than this leave too few lit, highlight-free observations per pixel for a reliable fit.
 MIN_IMAGES = 6
 #: Fewer fitted object pixels than this cannot fix the 3 x 3 ambiguity.
 MIN_PIXELS = 64
+#: rank "auto" fits the ambient model (rank 4) when the ambient part it finds is at least this share of the
+#: images' brightness (mean over the images). Found on DiLiGenT's dark-room captures (K = 16, seeds 0-2):
+#: -0.33 to -0.01; with as much ambient as direct light added (0.22-0.59 added): ball 0.52-0.62, cat 0.20-0.31,
+#: reading -0.11-0.09; with three times as much (0.41-0.81): ball 0.76-0.84, cat 0.39-0.48, reading -0.11-0.19
+#: (benchmarks/ambient_real.py, three objects; docs/demo_model.md).
+AMBIENT_SHARE = 0.1
+
+
+def _choose_rank(rank: str | int, fit: AmbientFit | None) -> tuple[int, str]:
+    """(3 or 4, why) from the requested ``rank`` and the ambient fit (None when rank 3 was asked for)."""
+    share = float(np.mean(fit.share)) if fit is not None else float("nan")
+    if rank in (3, 4):
+        return int(rank), f"rank {rank}: asked for; ambient share {share:.3f}"
+    if share >= AMBIENT_SHARE:
+        return 4, f"rank 4: ambient share {share:.3f} >= {AMBIENT_SHARE} (an ambient light: removed before the fit)"
+    return 3, f"rank 3: ambient share {share:.3f} < {AMBIENT_SHARE} (no ambient light to speak of)"
+
+
+@dataclass(frozen=True)
+class _Resolved:
+    """The stage at one rank, up to the decision: the fit, its statistics, the resolved pseudo-normals b [P, 3]
+    and lights [3, K] and normals [P, 3] (None when it stopped early, with ``reason``)."""
+
+    fit: Factorisation
+    fitted: np.ndarray
+    fitted_map: np.ndarray
+    stats: dict[str, Any]
+    reason: str | None = None
+    b: np.ndarray | None = None
+    lights: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+
+def _resolve(matrix: IntensityMatrix, fit: Factorisation, target: np.ndarray, valid: np.ndarray, depth_scale: str,
+             max_highlight_error_deg: float) -> _Resolved:
+    """Integrability to GBR and its resolution (prior, then highlights or diffuse maxima) of the factorisation
+    ``fit`` of ``matrix`` over the ``valid`` [H, W] pixels (``target`` [P, 3] their prior normals)."""
+    height, width = valid.shape
+    fitted = fit.inliers.sum(axis=1) >= 3
+    fitted_map = np.zeros((height, width), bool)
+    fitted_map[valid] = fitted
+    stats: dict[str, Any] = {"images_used": int(fit.images.sum()), "inlier_fraction": float(fit.inliers.mean()),
+                             "explained": fit.explained, "saturated_fraction": matrix.saturated_fraction}
+    if fitted.sum() < MIN_PIXELS or fit.images.sum() < MIN_IMAGES:
+        return _Resolved(fit, fitted, fitted_map, stats, f"too little to fit: {int(fitted.sum())} pixels with 3+ "
+                         f"inlier values, {int(fit.images.sum())} images consistent with one distant light")
+    grid = np.zeros((height, width, 3))
+    grid[fitted_map] = fit.b[fitted]
+    integrability = integrable_frame(grid, fitted_map)
+    stats.update(integrability_gap=integrability.gap, integrability_residual=integrability.residual)
+    if integrability.frame is None:
+        return _Resolved(fit, fitted, fitted_map, stats,
+                         "no integrable frame: the fitted pseudo-normals are degenerate")
+    b = fit.b @ integrability.frame
+    lights = np.linalg.solve(integrability.frame, fit.lights)
+    gbr = gbr_from_prior(b[fitted], target[fitted])
+    b, lights = b @ gbr, np.linalg.solve(gbr, lights)
+    from_prior = b
+    resolve, highlight_error, source = np.eye(3), None, "prior"
+    if depth_scale == "highlights":
+        resolve, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                 lights[:, fit.images], max_highlight_error_deg)
+        source = "highlights" if highlight_error is not None and highlight_error <= max_highlight_error_deg else ""
+        diffuse = None if source else ldr_depth_scale(b[fitted], lights[:, fit.images])
+        if diffuse is not None:
+            resolve, source = gbr_matrix(0.0, 0.0, 1.0 / diffuse), "diffuse maxima"
+        b, lights, gbr = b @ resolve, np.linalg.solve(resolve, lights), gbr @ resolve
+    found = support_plane(b[fitted])
+    plane = None
+    if found is not None:  # its members over all valid pixels (unfitted ones are not in it)
+        members = np.zeros(len(b), bool)
+        members[np.flatnonzero(fitted)[found.members]] = True
+        plane = Plane(found.normal, found.share, members)
+    candidates = {"network": from_prior, source or "network": b}
+    if plane is not None and plane.share >= PLANE_SHARE:  # scored, not used (frame.py says why)
+        candidates["support plane"] = b @ plane_gbr(plane.normal)
+    stats["frame"] = {"chosen": source or "network", "plane_share": plane.share if plane is not None else 0.0,
+                      "candidates": {name: frame_scores(value, target, valid, fitted_map, plane)
+                                     for name, value in candidates.items()}}
+    rows, columns = np.nonzero(valid)
+    positions = np.stack([columns, -rows], axis=1)[fitted].astype(np.float64)  # x right, y up
+    stats.update(light_variation(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                 fit.inliers[fitted][:, fit.images], positions))
+    scale = float(1.0 / resolve[2, 2])
+    normals = np.where(fitted[:, None], unit(b), target)
+    change = np.degrees(np.arccos(np.clip(np.sum(normals * target, axis=1), -1.0, 1.0)))
+    mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
+    stats.update(gbr=[mu, nu, lam], depth_scale=scale, depth_scale_from=source or "prior",
+                 highlight_error_deg=highlight_error,
+                 change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]),
+                 lambertian_residual=lambertian_residual(matrix.intensity[fitted][:, fit.images], b[fitted],
+                                                         lights[:, fit.images]))
+    return _Resolved(fit, fitted, fitted_map, stats, None, b, lights, normals)
 
 
 @dataclass(frozen=True)
@@ -36,7 +132,9 @@ class UncalibratedResult:
     fitted from the images (>= 3 inlier values); applied: the normals are the stage's; reason: why (or why
     not); statistics: the figures the decision read (see :func:`geoprior.shading.decide.decide`) and the fit's
     (inlier_fraction, depth_scale and depth_scale_from, gbr (mu, nu, lambda), highlight_error_deg, change_deg
-    from the prior, images_used)."""
+    from the prior, images_used; rank, rank_reason, ambient_share [K], ambient [K] (lights' units, when applied),
+    ambient_photo; frame: the candidate frames' scores (:mod:`.frame`); light_direction_variation_deg,
+    light_strength_variation, near_light (:mod:`.near`))."""
 
     normals: np.ndarray
     mask: np.ndarray
@@ -78,12 +176,13 @@ def _check(images: np.ndarray, mask: np.ndarray, prior: np.ndarray) -> None:
 
 
 def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights: np.ndarray,
-            inliers: np.ndarray) -> np.ndarray:
-    """Per-channel least-squares albedo [P, C] of unit ``normals`` [P, 3] under ``lights`` [3, K], inliers only."""
+            inliers: np.ndarray, ambient: np.ndarray) -> np.ndarray:
+    """Per-channel least-squares albedo [P, C] of unit ``normals`` [P, 3] under ``lights`` [3, K] and the
+    ``ambient`` [K] (in the lights' units), inliers only."""
     values = images[:, pixels].astype(np.float64)  # [K, P, C] or [K, P]
     values = np.where(np.isfinite(values), values, 0.0)
     values = values[..., None] if values.ndim == 2 else values
-    shading = np.clip(normals @ lights, 0, None) * inliers  # [P, K]
+    shading = (np.clip(normals @ lights, 0, None) + ambient[None]) * inliers  # [P, K]
     top = np.einsum("pk,kpc->pc", shading, values)
     bottom = np.sum(shading**2, axis=1, keepdims=True)
     albedo = np.divide(top, bottom, out=np.zeros_like(top), where=bottom > 0)
@@ -94,7 +193,9 @@ def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights:
 
 def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
                     mode: Literal["auto", "on"] = "auto", depth_scale: Literal["prior", "highlights"] = "highlights",
-                    max_highlight_error_deg: float = 3.0, dark: float = 0.02) -> UncalibratedResult:
+                    max_highlight_error_deg: float = 3.0, dark: float = 0.02,
+                    rank: Literal["auto", 3, 4] = "auto", ambient_photo: np.ndarray | None = None
+                    ) -> UncalibratedResult:
     """Uncalibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
 
@@ -104,14 +205,20 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     reason; ValueError only for inconsistent shapes or an unknown mode. dark: values below this share of their
     image's 99th percentile count as shadow. depth_scale "highlights": the highlights set the whole GBR map when
     they agree with it within ``max_highlight_error_deg``, else the diffuse maxima set the depth scale; "prior":
-    the prior's GBR is kept.
+    the prior's GBR is kept. rank 3: one distant light per image; 4: plus an ambient light (albedo x ambient_k
+    added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4 when the ambient part is at
+    least :data:`AMBIENT_SHARE` of the images
+    (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"`` [K], ``"ambient"`` [K] in the lights' units).
+    ambient_photo [H, W, 3] / [H, W]: a photograph with the moving light off, subtracted from every image first
+    (same type and scale; where it or an image is clipped the value is left out); rank "auto" then still checks
+    what ambient is left.
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
     prior = np.asarray(prior, dtype=np.float64)
     _check(images, mask, prior)
-    if mode not in ("auto", "on") or depth_scale not in ("prior", "highlights"):
-        raise ValueError(f"mode must be 'auto' or 'on' and depth_scale 'prior' or 'highlights', got {mode!r}, "
-                         f"{depth_scale!r}")
+    if mode not in ("auto", "on") or depth_scale not in ("prior", "highlights") or rank not in ("auto", 3, 4):
+        raise ValueError(f"mode must be 'auto' or 'on', depth_scale 'prior' or 'highlights' and rank 'auto', 3 or 4, "
+                         f"got {mode!r}, {depth_scale!r}, {rank!r}")
     num, height, width = images.shape[:3]
     valid = mask & np.isfinite(prior).all(axis=-1) & (np.linalg.norm(np.nan_to_num(prior), axis=-1) > 0)
     target = np.zeros((height, width, 3))
@@ -127,54 +234,46 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         return keep(f"needs at least {MIN_IMAGES} images, got {num}")
     if valid.sum() < MIN_PIXELS:
         return keep(f"needs at least {MIN_PIXELS} object pixels with a prior normal, got {int(valid.sum())}")
-    matrix = intensity_matrix(images, valid, dark=dark)
+    off = None if ambient_photo is None else np.asarray(ambient_photo)
+    matrix = intensity_matrix(images, valid, dark=dark, ambient_photo=off)
     if matrix.images.sum() < MIN_IMAGES:
         return keep(f"only {int(matrix.images.sum())} of {num} images have enough lit, unsaturated values "
                     f"(needs {MIN_IMAGES})", {"saturated_fraction": matrix.saturated_fraction})
     fit = factorise(matrix, target[valid])
-    fitted = fit.inliers.sum(axis=1) >= 3
-    fitted_map = np.zeros((height, width), bool)
-    fitted_map[valid] = fitted
-    stats: dict[str, Any] = {"images_used": int(fit.images.sum()), "inlier_fraction": float(fit.inliers.mean()),
-                             "explained": fit.explained, "saturated_fraction": matrix.saturated_fraction}
-    if fitted.sum() < MIN_PIXELS or fit.images.sum() < MIN_IMAGES:
-        return keep(f"too little to fit: {int(fitted.sum())} pixels with 3+ inlier values, "
-                    f"{int(fit.images.sum())} images consistent with one distant light", stats, fitted_map)
-    grid = np.zeros((height, width, 3))
-    grid[fitted_map] = fit.b[fitted]
-    integrability = integrable_frame(grid, fitted_map)
-    stats.update(integrability_gap=integrability.gap, integrability_residual=integrability.residual)
-    if integrability.frame is None:
-        return keep("no integrable frame: the fitted pseudo-normals are degenerate", stats, fitted_map)
-    b = fit.b @ integrability.frame
-    lights = np.linalg.solve(integrability.frame, fit.lights)
-    gbr = gbr_from_prior(b[fitted], target[valid][fitted])
-    b, lights = b @ gbr, np.linalg.solve(gbr, lights)
-    resolve, highlight_error, source = np.eye(3), None, "prior"
-    if depth_scale == "highlights":
-        resolve, highlight_error = highlight_gbr(matrix.intensity[fitted][:, fit.images], b[fitted],
-                                                 lights[:, fit.images], max_highlight_error_deg)
-        source = "highlights" if highlight_error is not None and highlight_error <= max_highlight_error_deg else ""
-        diffuse = None if source else ldr_depth_scale(b[fitted], lights[:, fit.images])
-        if diffuse is not None:
-            resolve, source = gbr_matrix(0.0, 0.0, 1.0 / diffuse), "diffuse maxima"
-        b, lights, gbr = b @ resolve, np.linalg.solve(resolve, lights), gbr @ resolve
-    scale = float(1.0 / resolve[2, 2])
-    normals = np.where(fitted[:, None], unit(b), target[valid])
-    change = np.degrees(np.arccos(np.clip(np.sum(normals * target[valid], axis=1), -1.0, 1.0)))
-    mu, nu, lam = (float(gbr[2, i] / gbr[0, 0]) for i in range(3))  # gbr is +-gbr_matrix(mu, nu, lam)
-    stats.update(gbr=[mu, nu, lam], depth_scale=scale, depth_scale_from=source or "prior",
-                 highlight_error_deg=highlight_error,
-                 change_deg=float(change.mean()), **light_statistics(lights[:, fit.images]),
-                 lambertian_residual=lambertian_residual(matrix.intensity[fitted][:, fit.images], b[fitted],
-                                                         lights[:, fit.images]))
+    ambient = ambient_fit(matrix, target[valid], fit.b @ fit.lights) if rank != 3 else None
+    chosen, rank_reason = _choose_rank(rank, ambient)
+    original = matrix
+    if chosen == 4 and ambient is not None:
+        matrix = remove_ambient(matrix, ambient, dark=dark)
+        fit = factorise(matrix, target[valid])
+    best = _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)
+    if chosen == 4 and best.b is not None:  # the residual of ambient + direct against the images themselves
+        rows, used = best.fitted, best.fit.images
+        direct = np.clip(best.b[rows] @ best.lights[:, used], 0, None)
+        left = float(np.abs(matrix.intensity[rows][:, used] - direct).sum())
+        best.stats.update(lambertian_residual_direct=best.stats["lambertian_residual"],
+                          lambertian_residual=left / max(float(np.abs(original.intensity[rows][:, used]).sum()),
+                                                         1e-12))
+    stats = {**best.stats, "rank": chosen, "rank_reason": rank_reason, "ambient_photo": off is not None,
+             "ambient_share": [float(v) for v in ambient.share] if ambient is not None else None,
+             "ambient_explained_gain": ambient.explained_gain if ambient is not None else None}
+    if best.reason is not None:
+        return keep(best.reason, stats, best.fitted_map)
+    fit, b, lights, normals, fitted, fitted_map = (best.fit, best.b, best.lights, best.normals, best.fitted,
+                                                   best.fitted_map)
     decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
     if not decision.apply:
         return keep(decision.reason, stats, fitted_map)
     out = np.zeros((height, width, 3), np.float32)
     out[valid] = normals
     albedo = np.zeros((height, width, 3), np.float32)
-    albedo[valid] = _albedo(images, valid, normals, lights, fit.inliers & fit.images)
+    ambient_light = np.zeros(num)
+    if chosen == 4 and ambient is not None:  # the ambient part in the lights' units: albedo |b| x ambient_light
+        size = np.linalg.norm(b[fitted], axis=1)
+        ambient_light = ambient.ambient * float(np.median(ambient.image[fitted] / np.maximum(size, 1e-12)))
+    stats["ambient"] = [float(v) for v in ambient_light]
+    direct = images if off is None else images.astype(np.float32) - off[None].astype(np.float32)
+    albedo[valid] = _albedo(direct, valid, normals, lights, fit.inliers & fit.images, ambient_light)
     resolved = lights.T.astype(np.float32)
     resolved[~fit.images] = np.nan
     return UncalibratedResult(out, valid, albedo, resolved, fitted_map, True, decision.reason, stats)
