@@ -24,7 +24,7 @@ def _no_network(monkeypatch: pytest.MonkeyPatch) -> None:
     def refuse(*args, **kwargs):
         raise AssertionError("geoprior check loaded a model")
 
-    for module in (geoprior.models.pretrained, geoprior.cli, geoprior.cli.common):
+    for module in (geoprior.models.pretrained, geoprior.cli.common):  # the modules holding the name
         monkeypatch.setattr(module, "load_model", refuse)
 
 
