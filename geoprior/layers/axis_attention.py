@@ -3,39 +3,47 @@
 * ``frame``:  each image attends within itself        -> sequences [B*K, P, C]
 * ``global``: all tokens of all images attend jointly -> sequences [B, K*P, C]
 * ``light``:  each token slot attends across the K images (light-axis attention) -> [B*P, K, C]
+
+The shuffles are einops patterns (:data:`SEQUENCE_PATTERNS`), so each axis reads as what it groups.
 """
 from __future__ import annotations
 
 from typing import Literal
 
+from einops import rearrange
 from torch import Tensor
 
 from .block import Block
 
-__all__ = ["AxisAttentionBlock", "AttentionAxis", "to_sequences", "from_sequences"]
+__all__ = ["AxisAttentionBlock", "AttentionAxis", "SEQUENCE_PATTERNS", "to_sequences", "from_sequences"]
 
 AttentionAxis = Literal["frame", "global", "light"]
+
+#: The attention sequences of each axis as an einops pattern over [B, K, P, ...] (``...``: channels, or the
+#: 2 RoPE coordinates of ``pos``). The batch of sequences comes first, the sequence itself second.
+SEQUENCE_PATTERNS: dict[str, str] = {
+    "frame": "b k p ... -> (b k) p ...",
+    "global": "b k p ... -> b (k p) ...",
+    "light": "b k p ... -> (b p) k ...",
+}
+
+
+def _pattern(axis: str) -> str:
+    try:
+        return SEQUENCE_PATTERNS[axis]
+    except KeyError:
+        raise ValueError(f"unknown attention axis {axis!r}; expected 'frame', 'global' or 'light'") from None
 
 
 def to_sequences(x: Tensor, axis: AttentionAxis) -> Tensor:
     """[B, K, P, ...] -> the attention sequences of ``axis`` (see module doc)."""
-    B, K, P = x.shape[:3]
-    rest = x.shape[3:]
-    if axis == "frame":
-        return x.reshape(B * K, P, *rest)
-    if axis == "global":
-        return x.reshape(B, K * P, *rest)
-    if axis == "light":
-        return x.transpose(1, 2).reshape(B * P, K, *rest)
-    raise ValueError(f"unknown attention axis {axis!r}; expected 'frame', 'global' or 'light'")
+    return rearrange(x, _pattern(axis))
 
 
 def from_sequences(x: Tensor, axis: AttentionAxis, B: int, K: int, P: int) -> Tensor:
     """Inverse of :func:`to_sequences`: back to a contiguous [B, K, P, ...]."""
-    rest = x.shape[2:]
-    if axis == "light":
-        return x.reshape(B, P, K, *rest).transpose(1, 2).contiguous()
-    return x.reshape(B, K, P, *rest)
+    source, target = _pattern(axis).split(" -> ")
+    return rearrange(x, f"{target} -> {source}", b=B, k=K, p=P).contiguous()
 
 
 class AxisAttentionBlock(Block):

@@ -13,6 +13,7 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
+from einops import rearrange
 from torch import Tensor, nn
 
 __all__ = ["MultiHeadAttentionBlock", "SAB", "PMA", "CommunicationBlock", "AggregationBlock", "AttentionScale"]
@@ -61,14 +62,14 @@ class MultiHeadAttentionBlock(nn.Module):
         self.drop2 = nn.Dropout(dropout)
 
     def _heads(self, t: Tensor) -> Tensor:
-        return t.unflatten(-1, (self.num_heads, -1)).transpose(-3, -2)  # [B, h, N, d]
+        return rearrange(t, "... n (h d) -> ... h n d", h=self.num_heads)
 
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
         q = self._heads(self.fc_q(self.ln0(x)))
         k, v = self._heads(self.fc_k(y)), self._heads(self.fc_v(y))
         p = self.dropout if self.training else 0.0
         o = q + F.scaled_dot_product_attention(q, k, v, dropout_p=p, scale=self.scale)
-        o = o.transpose(-3, -2).flatten(-2)
+        o = rearrange(o, "... h n d -> ... n (h d)")
         return o + self.drop2(self.fc_o2(self.drop1(F.gelu(self.fc_o1(self.ln1(o))))))
 
     def extra_repr(self) -> str:
