@@ -3,15 +3,25 @@ from . import _moved
 from .branches import (
     Aggregator,
     DinoV2,
+    DinoV2Backbone,
     DPTHead,
     FeatureBranch,
     GeometryBranch,
     LightBranch,
     MoGeBackbone,
+    TimmBackbone,
     TokenBackbone,
 )
 from .checkpoint import CheckpointError, load_strict, read_state_dict
-from .config import AggregatorConfig, BranchConfig, DecoderConfig, DPTConfig, GeoUniPSConfig, MoGeConfig
+from .config import (
+    AggregatorConfig,
+    BranchConfig,
+    DecoderConfig,
+    DPTConfig,
+    GeoUniPSConfig,
+    MoGeConfig,
+    TimmConfig,
+)
 from .decoder import PixelDecoder
 from .hub import resolve_weights
 from .models import GeoUniPS, get_config, list_presets, register_preset
@@ -23,7 +33,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "GeoUniPS", "Predictor", "GeometryBranch", "LightBranch", "PixelDecoder", "FeatureBranch", "TokenBackbone",
-    "Aggregator", "DinoV2", "DPTHead", "MoGeBackbone", "MoGeConfig", "GeoUniPSConfig", "AggregatorConfig",
-    "BranchConfig", "DPTConfig", "DecoderConfig", "get_config", "list_presets", "register_preset", "CheckpointError",
-    "load_strict", "read_state_dict", "resolve_weights",
+    "Aggregator", "DinoV2", "DinoV2Backbone", "DPTHead", "MoGeBackbone", "MoGeConfig", "TimmBackbone", "TimmConfig",
+    "GeoUniPSConfig", "AggregatorConfig", "BranchConfig", "DPTConfig", "DecoderConfig", "get_config", "list_presets",
+    "register_preset", "CheckpointError", "load_strict", "read_state_dict", "resolve_weights",
 ]

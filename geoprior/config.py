@@ -4,8 +4,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-__all__ = ["AggregatorConfig", "MoGeConfig", "DPTConfig", "BranchConfig", "DecoderConfig", "GeoUniPSConfig",
-           "InferenceDefaults"]
+__all__ = ["AggregatorConfig", "MoGeConfig", "TimmConfig", "DPTConfig", "BranchConfig", "DecoderConfig",
+           "GeoUniPSConfig", "InferenceDefaults"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,26 @@ class MoGeConfig:
 
 
 @dataclass(frozen=True)
+class TimmConfig:
+    """A timm ViT, made by name, as the frozen geometry backbone (one image at a time; the ``timm`` extra).
+
+    ``name``: a timm model (default DINOv2 ViT-L/14 with 4 registers; its keys convert exactly to and from
+    ours, :mod:`geoprior.branches.vit`). ``pretrained``: let timm fetch its own weights (needs the network;
+    otherwise load a file: ``GeometryBranch.from_timm(weights=...)`` or ``geoprior train --init``).
+    ``img_size``: the size the position embedding is laid out for (other sizes resample it; None: the model's
+    own, 518 for timm's DINOv2). ``norm_taps``:
+    pass every tapped block through the final LayerNorm. ``overrides``: more ``timm.create_model`` keywords as
+    (name, value) pairs, e.g. ``(("depth", 4), ("embed_dim", 64), ("num_heads", 4))`` for a small model.
+    """
+
+    name: str = "vit_large_patch14_reg4_dinov2"
+    pretrained: bool = False
+    img_size: int | None = None
+    norm_taps: bool = True
+    overrides: tuple[tuple[str, object], ...] = ()
+
+
+@dataclass(frozen=True)
 class DPTConfig:
     """Feature-only DPT projector; ``layer_indices`` pick the aggregator layers it reads.
 
@@ -69,14 +89,19 @@ class DPTConfig:
 class BranchConfig:
     """A feature branch: backbone tokens -> DPT map. ``frame_only`` skips global attention.
 
-    The backbone is the aggregator, unless ``moge`` is set: then it is that MoGe encoder (geometry branch only)
-    and ``aggregator`` is unused.
+    The backbone is the aggregator, unless ``moge`` or ``timm`` is set (not both): then it is that MoGe encoder
+    or timm ViT (geometry branch only) and ``aggregator`` is unused.
     """
 
     aggregator: AggregatorConfig = field(default_factory=AggregatorConfig)
     dpt: DPTConfig = field(default_factory=DPTConfig)
     frame_only: bool = False
     moge: MoGeConfig | None = None
+    timm: TimmConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.moge is not None and self.timm is not None:
+            raise ValueError("a branch has one backbone: set moge or timm, not both")
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from .config import AggregatorConfig, BranchConfig, DecoderConfig, DPTConfig, GeoUniPSConfig, MoGeConfig
+from .config import AggregatorConfig, BranchConfig, DecoderConfig, DPTConfig, GeoUniPSConfig, MoGeConfig, TimmConfig
 from .registry import Registry
 
 __all__ = ["register_preset", "get_config", "list_presets"]
@@ -78,3 +78,15 @@ register_preset("micro_moge", replace(
     get_config("micro"),
     geometry=BranchConfig(dpt=DPTConfig(layer_indices=(0, 1, 2, 3), **_MICRO_DPT),
                           moge=MoGeConfig(embed_dim=32, depth=4, num_heads=2))))
+
+# A timm ViT as the frozen geometry backbone (the timm extra), by default DINOv2 ViT-L/14-reg4 (VGGT's own tokenizer,
+# alone: no frame or global attention), taps 4/11/17/23; another timm ViT: replace(..., timm=TimmConfig(name=...)) or
+# GeometryBranch.from_timm(name). Initialise the backbone with --init (a DINOv2, VGGT-1B or timm file).
+_TIMM_GEOMETRY = BranchConfig(dpt=DPTConfig(layer_indices=(4, 11, 17, 23)), timm=TimmConfig())
+register_preset("geometry_only_timm", GeoUniPSConfig(
+    geometry=_TIMM_GEOMETRY, light=None, decoder=DecoderConfig(scales="single", embedding="pixel")))
+register_preset("dual_timm", replace(PAPER, geometry=_TIMM_GEOMETRY))
+register_preset("micro_timm", replace(
+    get_config("micro"),
+    geometry=BranchConfig(dpt=DPTConfig(layer_indices=(0, 1, 2, 3), **_MICRO_DPT), timm=TimmConfig(
+        img_size=112, overrides=(("depth", 4), ("embed_dim", 32), ("num_heads", 2))))))

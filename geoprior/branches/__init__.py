@@ -1,4 +1,4 @@
-"""Image stack -> per-image feature maps: geometry (frozen VGGT or MoGe) and light branches."""
+"""Image stack -> per-image feature maps: geometry (frozen VGGT, MoGe or a timm ViT) and light branches."""
 from .aggregator import Aggregator
 from .base import FeatureBranch, TokenBackbone
 from .dinov2 import DinoV2
@@ -6,6 +6,7 @@ from .dpt import DPTHead
 from .geometry import GeometryBranch
 from .light import LightBranch
 from .moge import MoGeBackbone
+from .vit import DinoV2Backbone, TimmBackbone
 
-__all__ = ["Aggregator", "DinoV2", "DPTHead", "FeatureBranch", "GeometryBranch", "LightBranch", "MoGeBackbone",
-           "TokenBackbone"]
+__all__ = ["Aggregator", "DinoV2", "DinoV2Backbone", "DPTHead", "FeatureBranch", "GeometryBranch", "LightBranch",
+           "MoGeBackbone", "TimmBackbone", "TokenBackbone"]

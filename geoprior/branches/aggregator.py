@@ -19,11 +19,12 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def standardize(images: Tensor) -> Tensor:
-    """ImageNet mean/std standardisation of [..., 3, H, W] images (constants, not state; VGGT and MoGe alike)."""
-    mean = torch.tensor(IMAGENET_MEAN, device=images.device, dtype=images.dtype).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=images.device, dtype=images.dtype).view(3, 1, 1)
-    return (images - mean) / std
+def standardize(images: Tensor, mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> Tensor:
+    """Per-channel standardisation of [..., 3, H, W] images (constants, not state): ImageNet mean/std unless
+    told otherwise (VGGT, MoGe and DINOv2 alike; a timm backbone passes its own)."""
+    mean_t = torch.tensor(mean, device=images.device, dtype=images.dtype).view(3, 1, 1)
+    std_t = torch.tensor(std, device=images.device, dtype=images.dtype).view(3, 1, 1)
+    return (images - mean_t) / std_t
 
 
 class Aggregator(nn.Module):

@@ -47,11 +47,16 @@ def build_aggregator(cfg: BranchConfig, *, device=None, dtype=None) -> Aggregato
 
 
 def build_backbone(cfg: BranchConfig, *, device=None, dtype=None) -> nn.Module:
-    """The branch's backbone: a MoGe encoder when ``cfg.moge`` is set, else the aggregator."""
+    """The branch's backbone: a MoGe encoder when ``cfg.moge`` is set, a timm ViT when ``cfg.timm`` is (timm is
+    imported then, not before), else the aggregator."""
     if cfg.moge is not None:
         from .moge import MoGeBackbone
 
         return MoGeBackbone(cfg.moge, device=device, dtype=dtype)
+    if cfg.timm is not None:
+        from .vit import TimmBackbone
+
+        return TimmBackbone(cfg.timm, device=device, dtype=dtype)
     return build_aggregator(cfg, device=device, dtype=dtype)
 
 

@@ -9,13 +9,14 @@ import torch
 from torch import Tensor, nn
 
 from ..checkpoint import load_strict, parameters_on_meta, read_state_dict
-from ..config import BranchConfig, DPTConfig, MoGeConfig
+from ..config import BranchConfig, DPTConfig, MoGeConfig, TimmConfig
 from ..hub import resolve_weights
 from ..presets import get_config
 from .aggregator import filter_vggt_1b
 from .base import FeatureBranch, build_backbone, build_dpt
 from .dpt import DPTHead
 from .moge import default_moge_layers, filter_moge_backbone, moge_encoder_config, moge_variant, read_moge_file
+from .vit import spread_taps
 
 __all__ = ["GeometryBranch"]
 
@@ -25,7 +26,8 @@ class GeometryBranch(FeatureBranch):
 
     With ``frozen=True`` (default) the backbone's parameters never require grad, it stays in eval mode
     when a parent calls ``.train()``, and it runs without autograd; only the projector trains. This holds for
-    whatever :class:`~geoprior.branches.base.TokenBackbone` the branch holds (VGGT aggregator, MoGe encoder).
+    whatever :class:`~geoprior.branches.base.TokenBackbone` the branch holds (VGGT aggregator, MoGe encoder,
+    a timm ViT: :meth:`from_timm`).
     """
 
     def __init__(self, backbone: nn.Module, projector: DPTHead, *, frozen: bool = True) -> None:
@@ -121,3 +123,30 @@ class GeometryBranch(FeatureBranch):
         branch = cls.from_config(branch_cfg, frozen=frozen)
         load_strict(branch.backbone.backbone, filter_moge_backbone(state_dict, cfg.version), source=str(path))
         return branch
+
+    @classmethod
+    def from_timm(cls, name: str = "vit_large_patch14_reg4_dinov2", *, weights: str | Path | None = None,
+                  pretrained: bool = False, layers: Sequence[int] | None = None, dpt: DPTConfig | None = None,
+                  img_size: int | None = None, norm_taps: bool = True, frozen: bool = True,
+                  **timm_kwargs) -> "GeometryBranch":
+        """A timm ViT made by name as the frozen backbone (needs the ``timm`` extra); the projector is fresh.
+
+        ``weights``: a file (or Hub repo id, :func:`geoprior.hub.resolve_weights`) loaded strictly: DINOv2 keys
+        (Meta's ``dinov2_*_pretrain.pth``, converted exactly), a VGGT-1B file (its DINOv2 tokenizer) or timm keys.
+        ``pretrained``: timm fetches the model's own weights instead (network). ``layers``: the 4 taps (default
+        :func:`~geoprior.branches.vit.spread_taps` of the depth). ``img_size``: the position embedding's layout
+        (None: the model's own). ``norm_taps``: taps pass the final LayerNorm. ``timm_kwargs`` go to
+        ``timm.create_model`` (``depth=4, embed_dim=64, num_heads=4`` for a small model). Shapes: images
+        [B, K, 3, H, W] in [0, 1], H and W multiples of the patch size -> [B, K, F, H/2, W/2].
+        """
+        if weights is not None and pretrained:
+            raise ValueError("give weights or pretrained=True, not both")
+        timm_cfg = TimmConfig(name, pretrained=pretrained, img_size=img_size, norm_taps=norm_taps,
+                              overrides=tuple(sorted(timm_kwargs.items())))
+        backbone = build_backbone(BranchConfig(timm=timm_cfg))
+        if weights is not None:
+            path = resolve_weights(weights)
+            backbone.load_weights(read_state_dict(path), source=str(path))
+        taps = tuple(int(i) for i in layers) if layers is not None else spread_taps(backbone.depth)
+        cfg = BranchConfig(dpt=replace(dpt or DPTConfig(), layer_indices=taps), timm=timm_cfg)
+        return cls(backbone, build_dpt(cfg, backbone), frozen=frozen)

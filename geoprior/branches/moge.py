@@ -2,17 +2,17 @@
 from __future__ import annotations
 
 import pickle
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ..checkpoint import CheckpointError, read_state_dict
 from ..config import MoGeConfig
-from .aggregator import standardize
 from .dinov2 import DinoV2
+from .vit import DinoV2Backbone, spread_taps
 
 __all__ = ["MoGeBackbone", "MOGE_ENCODERS", "MOGE_VARIANTS", "moge_variant", "default_moge_layers", "read_moge_file",
            "moge_file_version", "moge_encoder_config", "filter_moge_backbone"]
@@ -48,17 +48,12 @@ def moge_variant(name: str, **overrides) -> MoGeConfig:
 
 
 def default_moge_layers(depth: int) -> tuple[int, int, int, int]:
-    """Four taps spread shallow to deep, as the DPT projector's resize ladder expects: (4, 11, 17, 23) for 24
-    blocks (GeoUniPS's VGGT taps), otherwise (depth/4 − 1, depth/2 − 1, 3·depth/4 − 1, depth − 1), e.g.
-    (2, 5, 8, 11) for 12 blocks (floor division)."""
-    if depth == 24:
-        return (4, 11, 17, 23)
-    if depth < 4:
-        raise ValueError(f"a MoGe backbone needs at least 4 blocks for 4 taps, got {depth}")
-    return (max(0, depth // 4 - 1), depth // 2 - 1, (3 * depth) // 4 - 1, depth - 1)
+    """The projector's four taps for a ``depth``-block MoGe encoder: :func:`~geoprior.branches.vit.spread_taps`
+    ((4, 11, 17, 23) for 24 blocks, as GeoUniPS taps VGGT)."""
+    return spread_taps(depth, what="a MoGe backbone")
 
 
-class MoGeBackbone(nn.Module):
+class MoGeBackbone(DinoV2Backbone):
     """TokenBackbone over MoGe's DINOv2 ViT (no registers; key names of the ``backbone.*`` / ``encoder.backbone.*``
     entries of MoGe's ``model.pt``, under this module's ``backbone.``).
 
@@ -70,38 +65,11 @@ class MoGeBackbone(nn.Module):
     (token 0 is the normed CLS; ``patch_start_idx`` = 1).
     """
 
-    mixes_frames = False
-    patch_start_idx = 1
-
     def __init__(self, config: MoGeConfig = MoGeConfig(), *, device=None, dtype=None) -> None:
-        super().__init__()
+        super().__init__(DinoV2(config.embed_dim, config.depth, config.num_heads, mlp_ratio=config.mlp_ratio,
+                                num_register_tokens=0, patch_size=config.patch_size, img_size=config.img_size,
+                                pos_interp="legacy", device=device, dtype=dtype), norm_taps=config.norm_taps)
         self.config = config
-        self.backbone = DinoV2(config.embed_dim, config.depth, config.num_heads, mlp_ratio=config.mlp_ratio,
-                               num_register_tokens=0, patch_size=config.patch_size, img_size=config.img_size,
-                               pos_interp="legacy", device=device, dtype=dtype)
-
-    @property
-    def token_dim(self) -> int:
-        return self.config.embed_dim
-
-    @property
-    def patch_size(self) -> int:
-        return self.config.patch_size
-
-    @property
-    def depth(self) -> int:
-        return self.config.depth
-
-    def forward(self, images: Tensor, layers: Sequence[int]) -> list[Tensor]:
-        if images.ndim != 5 or images.shape[2] != 3:
-            raise ValueError(f"expected images [B, K, 3, H, W], got {tuple(images.shape)}")
-        B, K, _, H, W = images.shape
-        p = self.patch_size
-        if H % p or W % p:
-            raise ValueError(f"image size {H}x{W} is not a multiple of the patch size {p}")
-        x = standardize(images).flatten(0, 1)
-        taps = self.backbone.intermediate_layers(x, layers, norm=self.config.norm_taps)
-        return [t.unflatten(0, (B, K)) for t in taps]
 
 
 # ------------------------------------------------------------------------------------------ MoGe files

@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from geoprior.branches import MoGeBackbone
+from geoprior.branches import MoGeBackbone, TimmBackbone
 from geoprior.branches.aggregator import filter_vggt_1b
 from geoprior.branches.moge import filter_moge_backbone, moge_file_version
 from geoprior.checkpoint import CheckpointError, load_strict, read_state_dict
@@ -67,7 +67,9 @@ def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> 
     """Initialise ``model`` from a weight file, strictly.
 
     Official ``ckpt.pytmodel`` or our ``.safetensors`` (whole model), a VGGT-1B ``model.pt`` (geometry backbone
-    only), or a training checkpoint of ours that holds every tensor (``save_frozen``). ``projector``: the file is
+    only), or a training checkpoint of ours that holds every tensor (``save_frozen``). A preset whose geometry
+    backbone is a timm ViT also takes a DINOv2, VGGT-1B or timm file for that backbone
+    (:meth:`~geoprior.branches.TimmBackbone.load_weights`). ``projector``: the file is
     a geometry-task ``backbone.safetensors``; also load its pretrained projector into ``model.geometry.projector``.
     """
     path = Path(path)
@@ -87,6 +89,11 @@ def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> 
             _logger.info("initialised from training checkpoint %s (step %d)", path, obj["step"])
             return
     state = read_state_dict(path)
+    if isinstance(getattr(model.geometry, "backbone", None), TimmBackbone) and not projector \
+            and not any(k.startswith(("glc_upsample.", "module.glc_upsample.")) for k in state):
+        model.geometry.backbone.load_weights(state, source=str(path))
+        _logger.info("timm geometry backbone initialised from %s", path)
+        return
     if "aggregator.camera_token" in state and not any(k.startswith("glc_upsample.") for k in state):
         if model.geometry is None:
             raise CheckpointError(f"{path}: VGGT weights, but preset has no geometry branch")
