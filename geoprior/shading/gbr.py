@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import optimize
 
 from geoprior.shading.factor import unit
 
@@ -179,6 +178,8 @@ def highlight_gbr(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
 
     errors = [_highlight_error(b, lit, *found, gbr(0.0, 0.0, np.log(s))) for s in GBR_DEPTH_SCALES]
     start = np.array([0.0, 0.0, np.log(GBR_DEPTH_SCALES[int(np.argmin(errors))])])
+    from scipy import optimize  # here, not at import: scipy.optimize costs every command's start-up ~0.4 s
+
     full = optimize.minimize(lambda x: _highlight_error(b, lit, *found, gbr(*x)), start, method="Nelder-Mead",
                              options={"xatol": 1e-3, "fatol": 1e-3, "maxiter": 300})
     if full.fun > max_error_deg:
