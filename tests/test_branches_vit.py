@@ -11,6 +11,7 @@ from geoprior import DPTConfig, GeometryBranch, GeoUniPS, TimmBackbone, TimmConf
 from geoprior.branches import Aggregator, DinoV2, DinoV2Backbone
 from geoprior.branches.vit import TIMM_DINOV2, dinov2_to_timm, timm_state_dict, timm_to_dinov2
 from geoprior.checkpoint import CheckpointError, check_state_dict, save_safetensors
+from geoprior.models import infer_preset, match_presets
 
 timm = pytest.importorskip("timm")
 
@@ -144,9 +145,12 @@ def test_timm_presets_build_and_run(tmp_path):
     with torch.no_grad():
         normals = model(images, mask, generator=0)
     assert normals.shape == (1, 3, 64, 64) and torch.isfinite(normals).all()
-    with torch.device("meta"):
-        paper = GeoUniPS.from_preset("geometry_only_timm")
-    assert paper.geometry.backbone.vit.pos_embed.shape == (1, 37 * 37, 1024) and paper.light is None
+    paper = GeoUniPS.from_preset("geometry_only_timm", device="meta")  # ViT-L: no memory, no init
+    assert paper.geometry.backbone.vit.pos_embed.is_meta and paper.light is None
+    assert paper.geometry.backbone.vit.pos_embed.shape == (1, 37 * 37, 1024)
+    assert infer_preset(model.state_dict()) == "micro_timm"
+    matches, problems = match_presets(GeoUniPS.from_preset("micro", device="meta").state_dict())
+    assert matches == ["micro"] and not any(name.endswith("_timm") for name in problems)
 
 
 def test_train_init_loads_a_dinov2_file_into_a_timm_preset(tmp_path):
@@ -166,7 +170,9 @@ import geoprior.cli, geoprior.branches.vit
 from geoprior import GeoUniPS
 print("timm imported:", "timm" in sys.modules)
 sys.modules["timm"] = None  # from here on as on an install without the extra
-GeoUniPS.from_preset("micro")  # other presets never need it
+from geoprior.models import infer_preset
+micro = GeoUniPS.from_preset("micro")  # other presets never need it, nor does finding a checkpoint's preset
+assert infer_preset(micro.state_dict()) == "micro"
 try:
     GeoUniPS.from_preset("micro_timm")
 except geoprior.extras.MissingExtra as err:

@@ -5,6 +5,7 @@ timm is the ``timm`` extra and is imported only when a :class:`TimmBackbone` is 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from contextlib import nullcontext
 
 import torch
 from torch import Tensor, nn
@@ -145,8 +146,9 @@ class TimmBackbone(FrameBackbone):
     def __init__(self, config: TimmConfig = TimmConfig(), *, device=None, dtype=None) -> None:
         timm = require("timm", f"a timm backbone ({config.name})")
         kwargs = dict(config.overrides, **({} if config.img_size is None else {"img_size": config.img_size}))
-        vit = timm.create_model(config.name, pretrained=config.pretrained, num_classes=0, dynamic_img_size=True,
-                                **kwargs)
+        with torch.device(device) if device is not None else nullcontext():  # on "meta": no memory, no init cost
+            vit = timm.create_model(config.name, pretrained=config.pretrained, num_classes=0, dynamic_img_size=True,
+                                    **kwargs)
         missing = [a for a in ("forward_intermediates", "blocks", "patch_embed", "num_prefix_tokens", "embed_dim")
                    if not hasattr(vit, a)]
         if missing:
@@ -154,7 +156,7 @@ class TimmBackbone(FrameBackbone):
         cfg = getattr(vit, "pretrained_cfg", None) or {}
         super().__init__(cfg.get("mean", IMAGENET_MEAN), cfg.get("std", IMAGENET_STD))
         self.config = config
-        self.vit = vit.to(device=device, dtype=dtype)
+        self.vit = vit.to(dtype=dtype) if dtype is not None else vit
         patch = vit.patch_embed.patch_size
         self.patch_size = int(patch[0] if isinstance(patch, (tuple, list)) else patch)
         self.token_dim, self.depth = int(vit.embed_dim), len(vit.blocks)

@@ -302,11 +302,25 @@ class _ShapeOnly:
         return self._sd
 
 
+#: Where a timm geometry backbone's tensors sit in a GeoUniPS state dict (the geometry backbone is ``aggregator``).
+_TIMM_KEYS = "aggregator.vit."
+
+
+def _may_match(name: str, state_dict: Mapping[str, Tensor]) -> bool:
+    """False for a preset with a timm geometry backbone when the state dict has no timm tensors: it cannot match,
+    and building it would import timm (seconds) in every command that reads a checkpoint."""
+    geometry = get_config(name).geometry
+    return geometry is None or geometry.timm is None or any(k.startswith(_TIMM_KEYS) for k in state_dict)
+
+
 def match_presets(state_dict: Mapping[str, Tensor], presets: Sequence[str] | None = None
                   ) -> tuple[list[str], Problems]:
-    """(presets whose keys and shapes the state dict matches exactly, {preset: (missing, unexpected, mis-shaped)})."""
+    """(presets whose keys and shapes the state dict matches exactly, {preset: (missing, unexpected, mis-shaped)}).
+
+    Without ``presets`` every preset is checked, except those with a timm geometry backbone when the state dict
+    holds no timm tensors (``aggregator.vit.*``): they cannot match and are left out of the problems too."""
     problems: Problems = {}
-    for name in presets or list_presets():
+    for name in presets or [n for n in list_presets() if _may_match(n, state_dict)]:
         problems[name] = check_state_dict(_ShapeOnly(_preset_shapes(name)), state_dict)  # type: ignore[arg-type]
     matches = [n for n, (a, b, c) in problems.items() if not (a or b or c)]
     return matches, problems
