@@ -1,4 +1,5 @@
 """Behaviour of the model core beyond the golden fixtures: keys, checkpoints, freezing, determinism, batching."""
+import importlib.util
 import os
 import pickle
 from dataclasses import replace
@@ -50,6 +51,9 @@ def test_presets_build_on_meta_with_consistent_widths():
     assert {"paper", "tiny", "micro", "geometry_only", "light_only", "dual", "paper_single_pixel",
             "paper_dual_pixel", "paper_dual_patch21"} <= set(list_presets())
     for name in list_presets():
+        geometry = get_config(name).geometry
+        if geometry is not None and geometry.timm is not None and importlib.util.find_spec("timm") is None:
+            continue  # the *_timm presets need the timm extra (tests/test_branches_vit.py builds them)
         with torch.device("meta"):
             m = GeoUniPS.from_preset(name)
         glc = sum(b.out_channels for b in m.branches)
