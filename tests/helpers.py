@@ -34,7 +34,7 @@ FAST = ["--preset", "micro", "--tile-size", "32", "--max-res", "32", "--pixel-sa
 
 
 LIGHTS = np.array([[0.0, 0.0, 1.0], [0.4, 0.0, 0.92], [-0.4, 0.0, 0.92], [0.0, 0.4, 0.92], [0.0, -0.4, 0.92],
-                   [0.3, 0.3, 0.9]])
+                   [0.3, 0.3, 0.9], [-0.3, 0.3, 0.9], [0.3, -0.3, 0.9]])  # the first six are the default object's
 
 
 def sphere_normals(height: int = 48, width: int = 56, radius: float = 14.0) -> tuple[np.ndarray, np.ndarray]:

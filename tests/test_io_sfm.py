@@ -49,10 +49,11 @@ def test_read_sfm_follows_alicevisions_version_rules(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("layout", ["meshroom-plugin", "alicevision"])
 def test_sfm_round_trip_for_both_writers(tmp_path: Path, capsys: pytest.CaptureFixture[str], layout: str) -> None:
-    """2 poses x 6 lights in; per pose the node's files, and normalMaps.sfm listing one view per pose with its
+    """2 poses x 8 lights in; per pose the node's files, and normalMaps.sfm listing one view per pose with its
     intrinsics and pose kept; the normals decode to one another in each named frame."""
     sfm = write_sfm(tmp_path / "capture", version=["1", "2", "5"], intrinsic={
-        "focalLength": "35", "sensorWidth": "7", "pixelRatio": "1", "principalPoint": ["0", "0"]})
+        "focalLength": "35", "sensorWidth": "7", "pixelRatio": "1", "principalPoint": ["0", "0"]}, lights=8)
+    assert [len(pose.images) for pose in read_sfm(sfm)[0]] == [8, 8]
     out = tmp_path / "node"
     status, _, stderr = run_cli(capsys, "predict", "--sfm", sfm, "-o", out, *RANDOM, "--layout", layout)
     assert status == 0, stderr
