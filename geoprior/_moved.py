@@ -60,7 +60,7 @@ SCRIPTS: dict[str, tuple[str, ...]] = {"geoprior.render.cli": (), "geoprior.trai
 
 _SCRIPT = "import sys\nfrom geoprior.cli import main\nsys.exit(main([*{prefix!r}, *sys.argv[1:]]))\n"
 
-#: module -> {old name in it: the module that holds the name now}
+#: module -> {old name in it: the module that holds the name now, or "module:new_name" for a renamed one}
 MOVED_NAMES: dict[str, dict[str, str]] = {
     "geoprior.checkpoint": {  # key filters moved to the modules owning the keys (timm's checkpoint_filter_fn)
         "filter_geounips_official": "geoprior.models.sidecar",
@@ -76,6 +76,10 @@ MOVED_NAMES: dict[str, dict[str, str]] = {
         "load_model": "geoprior.models.pretrained",
         "setting_differences": "geoprior.io.identity",
     },
+    # every command's handler is named _cmd_<command>; the public "run" of three of them was the odd one out
+    "geoprior.cli.render": {"run": "geoprior.cli.render:_cmd_render"},
+    "geoprior.cli.train": {"run": "geoprior.cli.train:_cmd_train"},
+    "geoprior.cli.ablation": {"run": "geoprior.cli.ablation:_cmd_ablation"},
 }
 
 
@@ -91,8 +95,10 @@ def moved_names(module: str) -> Callable[[str], Any]:
     def __getattr__(name: str) -> Any:
         if name not in table:
             raise AttributeError(f"module {module!r} has no attribute {name!r}")
-        _warn(f"{module}.{name}", f"{table[name]}.{name}")
-        return getattr(importlib.import_module(table[name]), name)
+        new_module, _, new_name = table[name].partition(":")  # "module" (same name) or "module:new_name"
+        new_name = new_name or name
+        _warn(f"{module}.{name}", f"{new_module}.{new_name}")
+        return getattr(importlib.import_module(new_module), new_name)
 
     return __getattr__
 

@@ -148,7 +148,7 @@ def test_surface_options_are_checked_before_the_first_object(flags: list[str], m
 
 
 def test_a_failing_surface_keeps_the_normals(tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch) -> None:
-    from geoprior.cli import integrate as surface_cli
+    from geoprior.cli import common as surface_cli  # integrate_with_progress lives there
     from geoprior.surface.linear import ConvergenceError
 
     def fails(*args, **kwargs):

@@ -41,7 +41,8 @@ def test_the_new_paths_import_without_warnings() -> None:
 def test_an_old_name_warns_and_gives_the_object_at_its_new_home(module: str, name: str) -> None:
     with pytest.warns(FutureWarning, match=f"{module}.{name} has moved to .*removed in geoprior {REMOVED_IN}"):
         old = getattr(importlib.import_module(module), name)
-    assert old is getattr(importlib.import_module(MOVED_NAMES[module][name]), name)
+    new_module, _, new_name = MOVED_NAMES[module][name].partition(":")
+    assert old is getattr(importlib.import_module(new_module), new_name or name)
 
 
 def test_every_old_path_is_in_the_changelog() -> None:

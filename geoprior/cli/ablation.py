@@ -14,10 +14,11 @@ from pathlib import Path
 
 import torch
 
+from geoprior._moved import moved_names
 from geoprior.errors import UsageError
 from geoprior.train.table4 import WOODHAM, evaluate_runs, format_table
 
-__all__ = ["add_arguments", "register", "run"]
+__all__ = ["add_arguments", "register"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +42,7 @@ def _runs(items: Sequence[str]) -> list[tuple[str, str]]:
     return runs
 
 
-def run(args: argparse.Namespace) -> int:
+def _cmd_ablation(args: argparse.Namespace) -> int:
     """Evaluate the runs, print the table, write PREFIX.md and PREFIX.json."""
     runs = _runs(args.run)
     try:
@@ -65,4 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("ablation", help="Table-4 evaluation: mean angular error at several K per trained run",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=_cmd_ablation)
+
+
+#: The old public name of the handler (deprecated: geoprior._moved).
+__getattr__ = moved_names(__name__)

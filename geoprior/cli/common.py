@@ -14,6 +14,7 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from geoprior.distributed import Process, setup_process
@@ -25,11 +26,14 @@ from geoprior.models import list_presets
 from geoprior.models.pretrained import load_model
 from geoprior.precision import PRECISIONS
 from geoprior.predict import Predictor
+from geoprior.surface.integrate import METHODS, Surface, integrate
+from geoprior.surface.linear import ConvergenceError
+from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, check_focal, read_intrinsics
 
-__all__ = ["DTYPES", "GATHER_TIMEOUT", "failure_summary", "int_list", "k_list", "lights_of", "lights_option",
-           "lights_setting", "make_predictor", "model_options", "positive_int", "prepare_output", "progress",
-           "resolve_device", "shading_mode_of", "shading_option",
-           "start_processes", "write_text_atomic"]
+__all__ = ["DTYPES", "GATHER_TIMEOUT", "add_surface_options", "camera_from_args", "failure_summary", "int_list",
+           "integrate_with_progress", "k_list", "lights_of", "lights_option", "lights_setting", "make_predictor",
+           "model_options", "positive_int", "prepare_output", "progress", "resolve_device", "shading_mode_of",
+           "shading_option", "start_processes", "write_text_atomic"]
 
 
 DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16, "float64": torch.float64}
@@ -235,3 +239,57 @@ def lights_setting(lights: LightSet | str | None) -> dict[str, Any]:
     if lights is None:
         return {}
     return {"lights": lights.identity() if isinstance(lights, LightSet) else lights}
+
+
+# ------------------------------------------------ surface options (integrate, predict --surface)
+
+
+def add_surface_options(parser: argparse.ArgumentParser, *, method_flag: str = "--method") -> None:
+    """--intrinsics K.txt | --focal PX, the method, --k, --max-iter, --tol, --obj."""
+    group = parser.add_argument_group("surface")
+    camera = group.add_mutually_exclusive_group()
+    camera.add_argument("--intrinsics", help="3 x 3 intrinsics matrix (text, pixels): perspective camera")
+    camera.add_argument("--focal", type=float, help="focal length in pixels, principal point at the image centre")
+    group.add_argument(method_flag, dest="surface_method", choices=METHODS, default="bini",
+                       help="bini: bilateral (keeps discontinuities); poisson: masked least squares; fft: DCT "
+                            "(fastest, exact on a full rectangle). Default bini")
+    group.add_argument("--k", type=float, default=2.0, help="bilateral stiffness (default 2)")
+    group.add_argument("--scheme", choices=("geoprior", "paper", "sharp"), default="geoprior",
+                       help="bilateral scheme: geoprior (default: the paper's iterations, then edge normals on "
+                            "smooth edges), paper (as published), sharp (tuned on renders; loses on real normals)")
+    group.add_argument("--max-iter", type=int, default=150, help="bilateral iteration cap (default 150)")
+    group.add_argument("--tol", type=float, default=1e-4, help="bilateral stop: relative energy change (1e-4)")
+    group.add_argument("--obj", action="store_true", help="also write mesh.obj")
+
+
+def camera_from_args(args: argparse.Namespace, shape: tuple[int, int]) -> Camera:
+    """The camera the options describe (orthographic when neither --intrinsics nor --focal is given)."""
+    if getattr(args, "intrinsics", None):
+        return read_intrinsics(args.intrinsics)
+    if getattr(args, "focal", None) is not None:
+        return PerspectiveCamera.from_focal(check_focal(args.focal), shape)
+    return OrthographicCamera()
+
+
+def integrate_with_progress(normals: np.ndarray, mask: np.ndarray | None, camera: Camera, args: argparse.Namespace,
+                            *, source: str, mask_source: str = "mask", back_facing: str = "error") -> Surface:
+    """:func:`integrate` with a progress bar on stderr for the bilateral iterations."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=args.max_iter, desc=f"integrate {Path(source).name}", unit="it", disable=None,
+               file=sys.stderr, leave=False) if args.surface_method == "bini" else None
+
+    def step(iteration: int, energy: float) -> None:
+        if bar is not None:
+            bar.update(iteration - bar.n)
+            bar.set_postfix(energy=f"{energy:.4g}")
+
+    try:
+        return integrate(normals, mask, camera, args.surface_method, k=args.k, scheme=args.scheme,
+                         max_iter=args.max_iter, tol=args.tol, back_facing=back_facing,  # type: ignore[arg-type]
+                         callback=step, source=source, mask_source=mask_source)
+    except ConvergenceError as err:
+        raise ValueError(f"{source}: {err}") from None
+    finally:
+        if bar is not None:
+            bar.close()

@@ -147,7 +147,7 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
     return results
 
 
-def _run(args: argparse.Namespace) -> int:
+def _cmd_demo(args: argparse.Namespace) -> int:
     try:
         results = run_demo(Path(args.out), checkpoint=args.checkpoint, size=args.size, seed=args.seed,
                            overwrite=args.overwrite, device=args.device)
@@ -178,4 +178,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--overwrite", action="store_true")
-    p.set_defaults(func=_run)
+    p.set_defaults(func=_cmd_demo)

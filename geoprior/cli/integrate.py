@@ -1,4 +1,4 @@
-"""``geoprior integrate``: a normal map -> depth, mesh and preview; and the surface options of ``predict --surface``.
+"""``geoprior integrate``: a normal map -> depth, mesh and preview (its surface options: :mod:`geoprior.cli.common`).
 
 The files written are :mod:`geoprior.surface.outputs`'s. Depth is along the optical axis whatever the frame; mesh
 vertices and normals are in ``--frame`` (with ``opencv``, a perspective mesh's vertices are exactly K's pinhole
@@ -10,73 +10,19 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import sys
 import tempfile
 from pathlib import Path
-
-import numpy as np
 
 from geoprior.errors import UsageError
 from geoprior.frames import FRAMES
 from geoprior.io.images import read_image, read_mask, read_normals
 from geoprior.io.ownership import overlap
-from geoprior.surface.integrate import METHODS, Surface, integrate
-from geoprior.surface.linear import ConvergenceError
 from geoprior.surface.outputs import SURFACE_FILES, publish_surface, write_surface_outputs
-from geoprior.surface.projection import Camera, OrthographicCamera, PerspectiveCamera, check_focal, read_intrinsics
+from geoprior.surface.projection import check_focal
 
-__all__ = ["add_surface_options", "camera_from_args", "integrate_with_progress", "register"]
+from .common import add_surface_options, camera_from_args, integrate_with_progress
 
-
-def add_surface_options(parser: argparse.ArgumentParser, *, method_flag: str = "--method") -> None:
-    """--intrinsics K.txt | --focal PX, the method, --k, --max-iter, --tol, --obj."""
-    group = parser.add_argument_group("surface")
-    camera = group.add_mutually_exclusive_group()
-    camera.add_argument("--intrinsics", help="3 x 3 intrinsics matrix (text, pixels): perspective camera")
-    camera.add_argument("--focal", type=float, help="focal length in pixels, principal point at the image centre")
-    group.add_argument(method_flag, dest="surface_method", choices=METHODS, default="bini",
-                       help="bini: bilateral (keeps discontinuities); poisson: masked least squares; fft: DCT "
-                            "(fastest, exact on a full rectangle). Default bini")
-    group.add_argument("--k", type=float, default=2.0, help="bilateral stiffness (default 2)")
-    group.add_argument("--scheme", choices=("geoprior", "paper", "sharp"), default="geoprior",
-                       help="bilateral scheme: geoprior (default: the paper's iterations, then edge normals on "
-                            "smooth edges), paper (as published), sharp (tuned on renders; loses on real normals)")
-    group.add_argument("--max-iter", type=int, default=150, help="bilateral iteration cap (default 150)")
-    group.add_argument("--tol", type=float, default=1e-4, help="bilateral stop: relative energy change (1e-4)")
-    group.add_argument("--obj", action="store_true", help="also write mesh.obj")
-
-
-def camera_from_args(args: argparse.Namespace, shape: tuple[int, int]) -> Camera:
-    """The camera the options describe (orthographic when neither --intrinsics nor --focal is given)."""
-    if getattr(args, "intrinsics", None):
-        return read_intrinsics(args.intrinsics)
-    if getattr(args, "focal", None) is not None:
-        return PerspectiveCamera.from_focal(check_focal(args.focal), shape)
-    return OrthographicCamera()
-
-
-def integrate_with_progress(normals: np.ndarray, mask: np.ndarray | None, camera: Camera, args: argparse.Namespace,
-                            *, source: str, mask_source: str = "mask", back_facing: str = "error") -> Surface:
-    """:func:`integrate` with a progress bar on stderr for the bilateral iterations."""
-    from tqdm import tqdm
-
-    bar = tqdm(total=args.max_iter, desc=f"integrate {Path(source).name}", unit="it", disable=None,
-               file=sys.stderr, leave=False) if args.surface_method == "bini" else None
-
-    def step(iteration: int, energy: float) -> None:
-        if bar is not None:
-            bar.update(iteration - bar.n)
-            bar.set_postfix(energy=f"{energy:.4g}")
-
-    try:
-        return integrate(normals, mask, camera, args.surface_method, k=args.k, scheme=args.scheme,
-                         max_iter=args.max_iter, tol=args.tol, back_facing=back_facing,  # type: ignore[arg-type]
-                         callback=step, source=source, mask_source=mask_source)
-    except ConvergenceError as err:
-        raise ValueError(f"{source}: {err}") from None
-    finally:
-        if bar is not None:
-            bar.close()
+__all__ = ["register"]
 
 
 def _check_output(out: Path, inputs: list[Path], names: list[str], overwrite: bool) -> None:

@@ -47,7 +47,10 @@ from geoprior.shading import MIN_IMAGES, THRESHOLDS
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
 
 from .common import (
+    add_surface_options,
+    camera_from_args,
     failure_summary,
+    integrate_with_progress,
     lights_of,
     lights_option,
     lights_setting,
@@ -60,7 +63,6 @@ from .common import (
     shading_option,
     start_processes,
 )
-from .integrate import add_surface_options, camera_from_args, integrate_with_progress
 
 __all__ = ["FORMATS", "register"]
 

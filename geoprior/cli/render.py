@@ -10,10 +10,11 @@ import logging
 import time
 from pathlib import Path
 
+from geoprior._moved import moved_names
 from geoprior.extras import require
 from geoprior.io.ownership import refuse_overlap
 
-__all__ = ["register", "run"]
+__all__ = ["register"]
 
 _logger = logging.getLogger(__name__)
 
@@ -85,11 +86,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         help="scenes like a dark-room capture (DiLiGenT): one object, one distant light per image "
                              "within 50 degrees of the view axis, intensities varying 0.35-2.4, dark exposure; not "
                              "with --lighting or --max-objects")
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=_cmd_render)
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
+def _cmd_render(args: argparse.Namespace) -> int:
     """Render the scenes described by parsed ``args``; returns the exit code."""
     from geoprior.render.lights import list_hdri_files
     from geoprior.render.scene import RenderConfig
@@ -121,3 +122,7 @@ def run(args: argparse.Namespace) -> int:
     rate = counts["rendered"] / minutes if minutes > 0 and counts["rendered"] else 0.0
     _logger.info("done: %d rendered, %d skipped, %.2f scenes/min", counts["rendered"], counts["skipped"], rate)
     return 0
+
+
+#: The old public name of the handler (deprecated: geoprior._moved).
+__getattr__ = moved_names(__name__)

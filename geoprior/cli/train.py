@@ -12,11 +12,12 @@ from typing import Any
 
 import torch
 
+from geoprior._moved import moved_names
 from geoprior.io.ownership import refuse_overlap
 from geoprior.train import TrainConfig, train
 from geoprior.train.cost import step_cost_report
 
-__all__ = ["config_from_args", "register", "run"]
+__all__ = ["config_from_args", "register"]
 
 
 def _num_images(text: str) -> tuple[int, int]:
@@ -32,7 +33,7 @@ def _num_images(text: str) -> tuple[int, int]:
 
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``train`` sub-command (``set_defaults(func=run)``) to an ``add_subparsers()`` object."""
+    """Add the ``train`` sub-command (``set_defaults(func=_cmd_train)``) to an ``add_subparsers()`` object."""
     p = subparsers.add_parser("train", help="train GeoUniPS on synthetic scene folders (PS-Wild, PS-Mix, PS-Perp)",
                               description="Train GeoUniPS (paper recipe by default). Multi-GPU/CPU: "
                                           "torchrun --nproc_per_node N -m geoprior train ...")
@@ -105,7 +106,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     r.add_argument("--no-estimate", dest="estimate", action="store_false",
                    help="skip the memory estimate before the first step (it runs the step's shapes on the meta "
                         "device: about 10 CPU-seconds for the tiny preset)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=_cmd_train)
     return p
 
 
@@ -136,7 +137,7 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def run(args: argparse.Namespace) -> int:
+def _cmd_train(args: argparse.Namespace) -> int:
     """Entry point of ``geoprior train``: configure logging (rank 0 at INFO), say what a step will cost (rank 0),
     train, print where results are."""
     rank = int(os.environ.get("RANK", "0"))
@@ -155,3 +156,7 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger(__name__).info("finished at step %d: last loss %s, val MAE %s; weights in %s",
                                      result.step, result.loss, result.val_mae, result.run_dir / "model.safetensors")
     return 0
+
+
+#: The old public name of the handler (deprecated: geoprior._moved).
+__getattr__ = moved_names(__name__)
