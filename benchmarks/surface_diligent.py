@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from geoprior.io.images import read_image_native, read_mask, read_normals
+from geoprior.io.images import read_image_native, read_mask
+from geoprior.io.normal_maps import read_normals
 from geoprior.surface import PerspectiveCamera, integrate, read_intrinsics
 
 #: Cao et al.'s code, k = 2, perspective (mm), as given in ../shared/real_dev/README.md.

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from geoprior.cli import main
-from geoprior.io.images import write_normal_png
+from geoprior.io.normal_maps import write_normal_png
 from geoprior.models import GeoUniPS
 from geoprior.train import TrainConfig
 

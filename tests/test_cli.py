@@ -27,7 +27,7 @@ from geoprior.eval.runner import (
     records_to_json,
     records_to_table,
 )
-from geoprior.io.images import read_normal_map
+from geoprior.io.normal_maps import read_normal_file
 from geoprior.models import GeoUniPS
 from geoprior.models.pretrained import default_checkpoint
 
@@ -117,7 +117,7 @@ def test_predict_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFixtu
     mask = cv2.imread(str(folder / "mask.png"), cv2.IMREAD_UNCHANGED) > 0
     np.testing.assert_allclose(np.linalg.norm(normals[mask], axis=1), 1, atol=1e-5)
     assert not normals[~mask].any()
-    png16 = read_normal_map(folder / "normal16.png")
+    png16 = read_normal_file(folder / "normal16.png")
     np.testing.assert_allclose(png16[mask], normals[mask], atol=1e-3)
     assert "sphere: MAE" in stdout
 

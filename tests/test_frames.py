@@ -11,7 +11,7 @@ import torch
 from helpers import SIZE, decode_exr, sphere_in
 
 from geoprior.frames import FRAMES, convert_frame, convert_normals
-from geoprior.io.images import read_normals, write_normal_exr, write_normal_npy, write_normal_png
+from geoprior.io.normal_maps import read_normals, write_normal_exr, write_normal_npy, write_normal_png
 from geoprior.predict import Prediction
 
 

@@ -17,13 +17,8 @@ import torch
 from geoprior.checkpoint import save_safetensors
 from geoprior.io import atomic as atomic_mod
 from geoprior.io.atomic import atomic_write, atomic_write_text, commit_folder, staging_folder
-from geoprior.io.images import (
-    write_error_map,
-    write_mask,
-    write_normal_npy,
-    write_normal_png,
-    write_tiled_preview,
-)
+from geoprior.io.images import write_error_map, write_mask, write_tiled_preview
+from geoprior.io.normal_maps import write_normal_npy, write_normal_png
 
 
 @pytest.fixture

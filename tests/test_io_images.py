@@ -15,12 +15,18 @@ from geoprior.io import (
     read_image_native,
     read_mask,
     read_mask_with_source,
-    read_normal_map,
     write_error_map,
+    write_tiled_preview,
+)
+from geoprior.io.normal_maps import (
+    decode_normal_map,
+    decode_vectors,
+    read_normal_file,
+    read_normal_map,
+    read_vector_file,
     write_normal_exr,
     write_normal_npy,
     write_normal_png,
-    write_tiled_preview,
 )
 
 
@@ -150,10 +156,33 @@ def test_normal_png_official_encoding(tmp_path: Path, bits: int) -> None:
     assert (raw[~mask] == round(top / 2)).all()  # the encoded zero vector (128 / 32768) outside the mask
     black = write_normal_png(tmp_path / "black.png", normals, bits, mask=mask, background="black")
     assert not cv2.imread(str(black), cv2.IMREAD_UNCHANGED)[~mask].any()
-    decoded = read_normal_map(path)
+    decoded = read_normal_file(path)
     assert not decoded[~mask].any()
     max_err = 0.5 if bits == 8 else 0.01  # quantisation: half a level of 2/top per component
     assert angles_deg(decoded[mask], normals[mask]).max() < max_err
+
+
+def test_one_codec_for_every_normal_map_reader(tmp_path: Path) -> None:
+    """Issue 35: one decode of stored values (io.normal_maps): the object readers' unit normals, the training scenes'
+    raw vectors and the deprecated read_normal_map all go through decode_vectors."""
+    normals, mask = _sphere_normals()
+    path = write_normal_png(tmp_path / "normal.png", normals, 16, mask=mask)
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[..., ::-1]
+    vectors = decode_vectors(raw, 16, "offset")
+    np.testing.assert_array_equal(read_vector_file(path), vectors)  # the scenes' reader: not normalised
+    np.testing.assert_array_equal(read_normal_file(path), decode_normal_map(raw, 16, "offset"))
+    assert np.abs(np.linalg.norm(read_normal_file(path)[mask], axis=-1) - 1).max() < 1e-6
+    with pytest.raises(ValueError, match="differs from the images'"):
+        read_normal_file(path, size=(3, 3))
+    with pytest.warns(FutureWarning, match="read_normal_file"):
+        old = read_normal_map(path)
+    np.testing.assert_array_equal(old, read_normal_file(path))
+    with pytest.warns(FutureWarning, match="encoding='offset'"):
+        np.testing.assert_array_equal(decode_normal_map(raw, 16, "unit"), read_normal_file(path))
+    dili = np.rint((normals + 1) * 128).clip(0, 255).astype(np.uint8)
+    np.testing.assert_allclose(decode_vectors(dili, 8, "diligent")[mask], normals[mask], atol=1 / 128)
+    with pytest.raises(ValueError, match="8-bit only"):
+        decode_vectors(raw, 16, "diligent")
 
 
 def test_writers_refuse_to_overwrite_and_leave_no_temp_files(tmp_path: Path) -> None:

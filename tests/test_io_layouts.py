@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from helpers import FAST, SIZE, decode_exr, run_cli, sphere_in, write_sphere_object
 
-from geoprior.io.images import read_normals
 from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
+from geoprior.io.normal_maps import read_normals
 
 ALBEDO = np.stack([*np.meshgrid(np.linspace(0.1, 0.9, SIZE), np.linspace(0.2, 1.0, SIZE)),
                    np.full((SIZE, SIZE), 0.5)], axis=2).astype(np.float32)

@@ -26,7 +26,8 @@ import pytest
 from helpers import FAST, run_cli, write_sphere_object
 
 from geoprior.frames import convert_normals
-from geoprior.io.images import read_mask, read_normals
+from geoprior.io.images import read_mask
+from geoprior.io.normal_maps import read_normals
 from geoprior.surface.projection import PerspectiveCamera
 
 RANDOM = ["--random-weights", *FAST, "--shading", "off"]

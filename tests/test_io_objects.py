@@ -19,15 +19,8 @@ from geoprior.data.transforms import (
     uncrop_normals,
     working_size,
 )
-from geoprior.io import (
-    PSObject,
-    detect_format,
-    read_image_folder,
-    read_luces,
-    read_object,
-    read_ps_folder,
-    write_normal_png,
-)
+from geoprior.io import PSObject, detect_format, read_image_folder, read_luces, read_object, read_ps_folder
+from geoprior.io.normal_maps import write_normal_png
 
 H, W = 40, 48
 

@@ -17,7 +17,7 @@ from helpers import angles_deg
 
 from geoprior.cli import main as cli_main
 from geoprior.io import read_ps_folder
-from geoprior.io.images import read_normal_map
+from geoprior.io.normal_maps import read_normal_file
 from geoprior.render import (
     Camera,
     Light,
@@ -281,7 +281,7 @@ def test_layout_is_readable_by_loader(tmp_path: Path) -> None:
     obj = read_ps_folder(path)
     assert obj.images.shape == (3, 32, 32, 3) and obj.bit_depth == 16 and obj.images.max() <= 1
     assert obj.mask is not None and obj.mask.any()
-    exr = read_normal_map(path / "normal.exr")
+    exr = read_normal_file(path / "normal.exr")
     assert obj.normal_gt is not None
     np.testing.assert_allclose(obj.normal_gt[obj.mask], exr[obj.mask], atol=1e-4)
     assert np.all(obj.normal_gt[~obj.mask] == 0)

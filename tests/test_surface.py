@@ -13,7 +13,7 @@ import pytest
 from helpers import FAST, angles_deg, run_cli, write_sphere_object
 
 from geoprior.frames import convert_frame, convert_normals
-from geoprior.io.images import write_normal_png
+from geoprior.io.normal_maps import write_normal_png
 from geoprior.predict import Prediction
 from geoprior.surface import (
     ConvergenceError,
@@ -258,7 +258,7 @@ def test_integrate_cli_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert record["method"] == "bini" and record["camera"]["type"] == "perspective" and record["camera"]["fx"] == 600
     # the record is the library's own run on the same decoded map (an independent call), and its time is part of
     # the command's wall time
-    from geoprior.io.images import read_normals
+    from geoprior.io.normal_maps import read_normals
 
     ref = integrate(read_normals(normals_png).normals, None, PerspectiveCamera.from_focal(600, truth.mask.shape),
                     "bini", k=2)
@@ -527,7 +527,7 @@ def _mask_png(tmp_path: Path, truth) -> Path:
 
 def test_integrate_reads_the_frame_recorded_with_the_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("OpenEXR", reason="OpenEXR package not installed")
-    from geoprior.io.images import write_normal_exr
+    from geoprior.io.normal_maps import write_normal_exr
 
     truth = hemisphere(32)
     exr = write_normal_exr(tmp_path / "n.exr", truth.normals, mask=truth.mask, frame="opencv")

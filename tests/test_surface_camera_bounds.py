@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import run_cli, sphere_normals
 
-from geoprior.io.images import write_normal_png
+from geoprior.io.normal_maps import write_normal_png
 from geoprior.surface.projection import FOCAL_RANGE_PX, PerspectiveCamera, check_focal, read_intrinsics
 
 

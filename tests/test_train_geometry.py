@@ -306,7 +306,8 @@ def test_ablation_scores_a_soft_mask_only_where_the_gt_exists() -> None:
 
 def test_ablation_has_a_calibrated_least_squares_row(tmp_path: Path) -> None:
     from geoprior.eval import mean_angular_error, woodham
-    from geoprior.io import read_object, write_normal_png
+    from geoprior.io import read_object
+    from geoprior.io.normal_maps import write_normal_png
     from geoprior.render.blob import render_blob, write_diligent
 
     scene = render_blob(size=32, num_lights=8, seed=3)

@@ -20,8 +20,9 @@ import numpy as np
 
 from geoprior.eval import angular_error_map, mean_angular_error
 from geoprior.eval.runner import run_object
-from geoprior.io import read_object, write_error_map, write_normal_png, write_tiled_preview
+from geoprior.io import read_object, write_error_map, write_tiled_preview
 from geoprior.io.atomic import atomic_write, atomic_write_text
+from geoprior.io.normal_maps import write_normal_png
 from geoprior.models.pretrained import default_checkpoint, load_model
 from geoprior.predict import Predictor, select_images
 from geoprior.render.blob import render_blob, write_diligent

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from geoprior.errors import UsageError
 from geoprior.frames import FRAMES
-from geoprior.io.images import read_image, read_mask, read_normals
+from geoprior.io.images import read_image, read_mask
+from geoprior.io.normal_maps import read_normals
 from geoprior.io.ownership import overlap
 from geoprior.surface.outputs import SURFACE_FILES, publish_surface, write_surface_outputs
 from geoprior.surface.projection import check_focal

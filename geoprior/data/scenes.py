@@ -33,7 +33,8 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset, Sampler
 
-from geoprior.io.images import IMAGE_EXTENSIONS, read_image, read_image_native, read_mask
+from geoprior.io.images import is_image_file, read_image, read_mask
+from geoprior.io.normal_maps import read_vector_file
 
 from .augment import (
     Dihedral,
@@ -101,14 +102,10 @@ class SceneFiles:
         return dict(self.maps).get(name)
 
 
-def _is_image(path: Path) -> bool:
-    return path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS and not path.name.startswith(".")
-
-
 def _scan_ps_perp(folder: Path) -> SceneFiles | None:
     if not (folder / "gt_normal.png").is_file():
         return None
-    images = sorted(p for p in folder.iterdir() if p.name.startswith("L") and _is_image(p))
+    images = sorted(p for p in folder.iterdir() if p.name.startswith("L") and is_image_file(p))
     if not images:
         return None
     maps = (("depth", folder / "depth.npy"),) if (folder / "depth.npy").is_file() else ()
@@ -120,7 +117,7 @@ def _scan_ps_perp(folder: Path) -> SceneFiles | None:
 def _scan_ps_wild(folder: Path) -> SceneFiles | None:
     if not folder.name.endswith(".data") or not (folder / "normal.tif").is_file():
         return None
-    images = sorted(p for p in folder.iterdir() if p.name.startswith("0") and _is_image(p))
+    images = sorted(p for p in folder.iterdir() if p.name.startswith("0") and is_image_file(p))
     if not images:
         return None
     maps = tuple((_WILD_MAPS[p.name.lower()], p) for p in sorted(folder.iterdir())
@@ -131,11 +128,11 @@ def _scan_ps_wild(folder: Path) -> SceneFiles | None:
 
 
 def _scan_ps_mix(folder: Path) -> SceneFiles | None:
-    files = sorted(p for p in folder.iterdir() if _is_image(p) or p.suffix.lower() == ".npy")
-    normals = [p for p in files if p.name.lower().startswith("normal") and _is_image(p)]
+    files = sorted(p for p in folder.iterdir() if is_image_file(p) or p.suffix.lower() == ".npy")
+    normals = [p for p in files if p.name.lower().startswith("normal") and is_image_file(p)]
     if not normals:
         return None
-    images = [p for p in files if _is_image(p) and not p.name.lower().startswith(_NOT_OBSERVATIONS)]
+    images = [p for p in files if is_image_file(p) and not p.name.lower().startswith(_NOT_OBSERVATIONS)]
     if not images:
         return None
     maps: dict[str, Path] = {}
@@ -143,7 +140,7 @@ def _scan_ps_mix(folder: Path) -> SceneFiles | None:
         for prefix, name in _MIX_PREFIXES.items():
             if p.name.lower().startswith(prefix):
                 maps.setdefault(name, p)
-    masks = [p for p in files if p.name.lower().startswith("mask") and _is_image(p)]
+    masks = [p for p in files if p.name.lower().startswith("mask") and is_image_file(p)]
     return SceneFiles(folder.name.removesuffix(".data"), "ps_mix", tuple(images), normals[0],
                       masks[0] if masks else None, tuple(maps.items()), _TOLERANCE["ps_mix"])
 
@@ -214,14 +211,6 @@ def derive_seed(*values: int) -> int:
     return int(state >> np.uint64(1))
 
 
-def _decode_vectors(path: Path) -> np.ndarray:
-    """A vector map file -> float32 [H, W, 3]: integer files 2 v / max - 1, float files as stored."""
-    image = read_image_native(path, allow_black=True)
-    if image.bit_depth == 32:
-        return image.pixels.astype(np.float32)
-    return (2.0 * (image.pixels.astype(np.float32) / np.float32(2**image.bit_depth - 1)) - 1.0).astype(np.float32)
-
-
 def _unit_where_valid(vectors: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
     """[H, W, 3] -> (unit vectors, 0 where invalid; [H, W] bool valid = finite and |1 - |v|| < tolerance)."""
     finite = np.isfinite(vectors).all(axis=2)
@@ -239,7 +228,7 @@ def _read_map(name: str, path: Path) -> np.ndarray:
         data = np.load(path, allow_pickle=False).astype(np.float32)
         data = data[..., None] if data.ndim == 2 else data
     elif name == "view":
-        data, _ = _unit_where_valid(_decode_vectors(path), 1.0)
+        data, _ = _unit_where_valid(read_vector_file(path), 1.0)
     else:
         data = read_image(path, allow_black=True).pixels
     return np.ascontiguousarray(data[..., : MAP_CHANNELS[name]], dtype=np.float32)
@@ -381,7 +370,7 @@ class SceneDataset(Dataset):
         key = self._resolve(key)
         scene = self.scenes[key.index]
         rng = np.random.default_rng(key.seed)
-        normal, mask = _unit_where_valid(_decode_vectors(scene.normal), scene.normal_tolerance)
+        normal, mask = _unit_where_valid(read_vector_file(scene.normal), scene.normal_tolerance)
         if scene.mask is not None:
             file_mask = read_mask(scene.mask)
             if file_mask.shape != mask.shape:

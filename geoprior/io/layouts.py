@@ -32,8 +32,9 @@ import numpy as np
 
 from geoprior.frames import FRAMES, Frame
 from geoprior.io.atomic import atomic_write_text
-from geoprior.io.images import write_albedo, write_mask, write_normal_exr, write_normal_npy, write_normal_png
+from geoprior.io.images import write_albedo, write_mask
 from geoprior.io.meshroom import write_meshroom_files
+from geoprior.io.normal_maps import write_normal_exr, write_normal_npy, write_normal_png
 
 __all__ = ["LAYOUTS", "Layout", "layout_frame", "write_intrinsics_matrix", "write_layout"]
 

@@ -26,7 +26,8 @@ import numpy as np
 
 from geoprior.frames import convert_normals
 from geoprior.io.atomic import atomic_write
-from geoprior.io.images import cv2_writer, write_albedo, write_exr, write_mask, write_normal_exr
+from geoprior.io.images import cv2_writer, write_albedo, write_exr, write_mask
+from geoprior.io.normal_maps import write_normal_exr
 
 __all__ = ["MESHROOM_WRITERS", "alicevision_png", "plugin_png16", "world_normals", "write_meshroom_files"]
 

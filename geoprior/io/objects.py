@@ -25,14 +25,8 @@ import numpy as np
 import xxhash
 
 from geoprior.io.digest import HASH_NAME, file_digest
-from geoprior.io.images import (
-    IMAGE_EXTENSIONS,
-    PathLike,
-    decode_normal_map,
-    read_image,
-    read_image_native,
-    read_mask_with_source,
-)
+from geoprior.io.images import IMAGE_EXTENSIONS, PathLike, is_image_file, read_image, read_mask_with_source
+from geoprior.io.normal_maps import read_normal_file
 
 __all__ = [
     "GT_NORMAL_FILES",
@@ -57,8 +51,8 @@ _logger = logging.getLogger(__name__)
 #: GeoUniPS/SDM-UniPS loader's names first (``normal.png``, ``normal.tif``, ``gt_normal.png``; 2v/max - 1), then
 #: DiLiGenT's ``Normal_gt.png`` (v/128 - 1), a geoprior extension. Used by :func:`read_ps_folder` and
 #: :func:`geoprior.data.transforms.load_official` alike.
-GT_NORMAL_FILES: tuple[tuple[str, Literal["unit", "diligent"]], ...] = (
-    ("normal.png", "unit"), ("normal.tif", "unit"), ("gt_normal.png", "unit"), ("Normal_gt.png", "diligent"),
+GT_NORMAL_FILES: tuple[tuple[str, Literal["offset", "diligent"]], ...] = (
+    ("normal.png", "offset"), ("normal.tif", "offset"), ("gt_normal.png", "offset"), ("Normal_gt.png", "diligent"),
 )
 
 # Files that live next to the images but are never images of the stack.
@@ -127,10 +121,6 @@ class PSObject:
 
 def _natural_key(path: Path) -> list[Any]:
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
-
-
-def _is_image(path: Path) -> bool:
-    return path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS and not path.name.startswith(".")
 
 
 def _require_dir(path: PathLike) -> Path:
@@ -300,22 +290,12 @@ def _optional_mask(path: Path, size: tuple[int, int]) -> np.ndarray | None:
     return mask
 
 
-def _read_normal_file(path: Path, size: tuple[int, int], encoding: Literal["unit", "diligent"]) -> np.ndarray:
-    """A GT normal map [H, W, 3] float32 (0 where unknown); integer files decoded, float files as stored."""
-    image = read_image_native(path, allow_black=True)
-    if image.pixels.shape[:2] != size:
-        raise ValueError(f"{path}: normal map size {image.pixels.shape[:2]} differs from the images' {size}")
-    if image.bit_depth == 32:
-        return image.pixels
-    return decode_normal_map(image.pixels, image.bit_depth, encoding)
-
-
 def read_normal_gt(folder: PathLike, size: tuple[int, int]) -> tuple[np.ndarray | None, str | None]:
     """The first of :data:`GT_NORMAL_FILES` present in ``folder`` -> (normals [H, W, 3] float32, file name), or
     (None, None) when there is none. ``size`` (H, W): the images' size, which the map must have."""
     for name, encoding in GT_NORMAL_FILES:
         if _companion(Path(folder) / name):
-            return _read_normal_file(Path(folder) / name, size, encoding), name
+            return read_normal_file(Path(folder) / name, size, encoding), name
     return None, None
 
 
@@ -369,7 +349,7 @@ def read_ps_folder(path: PathLike, *, prefix: str = "L") -> PSObject:
     scene whose images each have one directional light gives its lights from ``scene.json``.
     """
     folder = _require_dir(path)
-    files = sorted(p for p in folder.iterdir() if p.name.startswith(prefix) and _is_image(p))
+    files = sorted(p for p in folder.iterdir() if p.name.startswith(prefix) and is_image_file(p))
     files = [p for p in files if p.name.lower() not in _RESERVED_NAMES]
     _report_unused(folder, files, lambda p: p.name.startswith(prefix), f"name does not start with {prefix!r}")
     images, bit_depth = _read_stack(files, folder)
@@ -431,7 +411,7 @@ def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"
             raise ImportError(f"{mat_file}: reading it needs scipy (pip install scipy)")
         raise FileNotFoundError(f"{mat_file}: missing")
     if normal_gt is None and has_png:
-        normal_gt = _read_normal_file(png_file, size, "diligent")
+        normal_gt = read_normal_file(png_file, size, "diligent")
         normal_file = png_file.name
     mask = _optional_mask(folder / "mask.png", size)
     return PSObject(
@@ -463,7 +443,7 @@ def read_luces(path: PathLike) -> PSObject:
     2v/65535 - 1, which is already the DiLiGenT frame) and ``led_params.txt`` (raw numbers in ``meta``; near-field
     LEDs, so ``light_dirs`` stays None)."""
     folder = _require_dir(path)
-    files = sorted((p for p in folder.iterdir() if _is_image(p) and p.stem.isdigit()), key=_natural_key)
+    files = sorted((p for p in folder.iterdir() if is_image_file(p) and p.stem.isdigit()), key=_natural_key)
     _report_unused(folder, files, lambda p: p.stem.isdigit(), "name is not a number")
     images, bit_depth = _read_stack(files, folder)
     size = images.shape[1:3]
@@ -473,7 +453,7 @@ def read_luces(path: PathLike) -> PSObject:
         name=folder.name,
         images=images,
         mask=_optional_mask(folder / "mask.png", size),
-        normal_gt=_read_normal_file(normal_file, size, "unit") if _companion(normal_file) else None,
+        normal_gt=read_normal_file(normal_file, size, "offset") if _companion(normal_file) else None,
         files=files,
         bit_depth=bit_depth,
         meta={"led_params": _read_led_params(params_file)} if _companion(params_file) else {},
@@ -486,7 +466,7 @@ def read_image_folder(path: PathLike) -> PSObject:
     dropped). No lights."""
     folder = _require_dir(path)
     files = sorted(
-        (p for p in folder.iterdir() if _is_image(p) and p.name.lower() not in _RESERVED_NAMES), key=_natural_key
+        (p for p in folder.iterdir() if is_image_file(p) and p.name.lower() not in _RESERVED_NAMES), key=_natural_key
     )
     _report_unused(folder, files, lambda p: True, "")
     images, bit_depth = _read_stack(files, folder)
@@ -566,7 +546,7 @@ def detect_format(path: PathLike) -> Literal["diligent", "luces", "ps_folder", "
         return "diligent"
     if _companion(folder / "led_params.txt"):
         return "luces"
-    if folder.name.endswith(".data") or any(p.name.startswith("L") and _is_image(p) for p in folder.iterdir()):
+    if folder.name.endswith(".data") or any(p.name.startswith("L") and is_image_file(p) for p in folder.iterdir()):
         return "ps_folder"
     return "image_folder"
 

@@ -48,7 +48,7 @@ import cv2
 import numpy as np
 
 from geoprior.io.atomic import commit_folder
-from geoprior.io.images import encode_normal_map, write_normal_exr
+from geoprior.io.normal_maps import encode_normal_map, write_normal_exr
 from geoprior.render.scene import (
     RenderConfig,
     RenderResult,
