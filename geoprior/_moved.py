@@ -79,6 +79,9 @@ MOVED_NAMES: dict[str, dict[str, str]] = {
     "geoprior.io.images": {name: "geoprior.io.normal_maps" for name in (  # the one home of the normal-map codec
         "NormalMap", "decode_normal_map", "encode_normal_map", "read_normal_map", "read_normals", "write_normal_exr",
         "write_normal_npy", "write_normal_png")},
+    "geoprior.data.scenes": {"LAYOUTS": "geoprior.data.scenes:SCENE_LAYOUTS",  # io.layouts.LAYOUTS is the output's
+                             "Layout": "geoprior.data.scenes:SceneLayout"},
+    "geoprior.data": {"LAYOUTS": "geoprior.data.scenes:SCENE_LAYOUTS"},
     # every command's handler is named _cmd_<command>; the public "run" of three of them was the odd one out
     "geoprior.cli.render": {"run": "geoprior.cli.render:_cmd_render"},
     "geoprior.cli.train": {"run": "geoprior.cli.train:_cmd_train"},

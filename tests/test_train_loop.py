@@ -200,7 +200,7 @@ def test_cli_maps_flags_onto_the_config(tmp_path: Path) -> None:
     cfg = config_from_args(args)
     assert cfg.data == ("a", "b") and cfg.steps == 5 and cfg.resume and cfg.num_images == (4, 5)
     assert cfg.freeze == ("encoder", "decoder") and cfg.ckpt_every == 3 and cfg.init == "w.safetensors"
-    assert cfg.seed == 9 and cfg.image_size == 64 and args.func.__name__ == "run"
+    assert cfg.seed == 9 and cfg.image_size == 64 and args.func.__name__ == "_cmd_train"
     defaults = config_from_args(parser.parse_args(["train", "--data", "a", "--out", "o"]))
     assert (defaults.lr, defaults.weight_decay, defaults.batch_size, defaults.pixel_samples) == (1e-4, 0.05, 2, 2048)
     assert defaults.num_images == (3, 6) and defaults.preset == "paper" and defaults.val_pixel_samples == 10000

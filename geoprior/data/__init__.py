@@ -1,8 +1,10 @@
 """Training data: scene-folder datasets (PS-Wild, PS-Mix, PS-Perp), seeded batching and augmentations."""
+from geoprior._moved import moved_names
+
 from .augment import Dihedral, choose_images, normalise_intensity, pick_normalisation, random_channel_order
 from .scenes import (
-    LAYOUTS,
     MAP_CHANNELS,
+    SCENE_LAYOUTS,
     PSMixDataset,
     PSPerpDataset,
     PSWildDataset,
@@ -18,7 +20,10 @@ from .scenes import (
 )
 
 __all__ = [
-    "LAYOUTS", "MAP_CHANNELS", "Dihedral", "PSMixDataset", "PSPerpDataset", "PSWildDataset", "SceneBatchSampler",
+    "SCENE_LAYOUTS", "MAP_CHANNELS", "Dihedral", "PSMixDataset", "PSPerpDataset", "PSWildDataset", "SceneBatchSampler",
     "SceneDataset", "SceneFiles", "SceneKey", "choose_images", "collate_scenes", "derive_seed", "detect_layout",
     "find_scenes", "normalise_intensity", "pick_normalisation", "random_channel_order", "split_scenes",
 ]
+
+#: ``LAYOUTS``, the scene layouts' old name here (deprecated).
+__getattr__ = moved_names(__name__)

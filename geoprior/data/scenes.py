@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset, Sampler
 
+from geoprior._moved import moved_names
 from geoprior.io.images import is_image_file, read_image, read_mask
 from geoprior.io.normal_maps import read_vector_file
 
@@ -46,9 +47,7 @@ from .augment import (
 )
 
 __all__ = [
-    "LAYOUTS",
     "MAP_CHANNELS",
-    "Layout",
     "PSMixDataset",
     "PSPerpDataset",
     "PSWildDataset",
@@ -61,12 +60,14 @@ __all__ = [
     "detect_layout",
     "find_scenes",
     "split_scenes",
+    "SCENE_LAYOUTS",
+    "SceneLayout",
 ]
 
 _logger = logging.getLogger(__name__)
 
-Layout = Literal["ps_wild", "ps_mix", "ps_perp"]
-LAYOUTS: tuple[str, ...] = ("ps_perp", "ps_wild", "ps_mix")  # the order "auto" tries them in
+SceneLayout = Literal["ps_wild", "ps_mix", "ps_perp"]
+SCENE_LAYOUTS: tuple[str, ...] = ("ps_perp", "ps_wild", "ps_mix")  # the order "auto" tries them in
 
 #: Optional per-pixel maps a sample can carry, and their channel counts.
 MAP_CHANNELS: dict[str, int] = {"base_color": 3, "roughness": 1, "metal": 1, "depth": 1, "view": 3}
@@ -91,7 +92,7 @@ class SceneFiles:
     """
 
     name: str
-    layout: Layout
+    layout: SceneLayout
     images: tuple[Path, ...]
     normal: Path
     mask: Path | None = None
@@ -149,21 +150,21 @@ _SCANNERS = {"ps_perp": _scan_ps_perp, "ps_wild": _scan_ps_wild, "ps_mix": _scan
 
 
 def _scan(folder: Path, layout: str) -> SceneFiles | None:
-    for name in (LAYOUTS if layout == "auto" else (layout,)):
+    for name in (SCENE_LAYOUTS if layout == "auto" else (layout,)):
         scene = _SCANNERS[name](folder)
         if scene is not None:
             return scene
     return None
 
 
-def find_scenes(root: str | Path, layout: Layout | Literal["auto"] = "auto") -> list[SceneFiles]:
+def find_scenes(root: str | Path, layout: SceneLayout | Literal["auto"] = "auto") -> list[SceneFiles]:
     """Scenes under ``root``: the folder itself if it is a scene, else its immediate sub-folders (name order).
 
     ``layout="auto"`` classifies each folder (PS-Perp, then PS-Wild, then PS-Mix). Raises FileNotFoundError for a
     missing root and ValueError when no scene is found.
     """
     if layout != "auto" and layout not in _SCANNERS:
-        raise ValueError(f"unknown layout {layout!r}; expected 'auto' or one of {', '.join(LAYOUTS)}")
+        raise ValueError(f"unknown layout {layout!r}; expected 'auto' or one of {', '.join(SCENE_LAYOUTS)}")
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: no such dataset folder")
@@ -178,7 +179,7 @@ def find_scenes(root: str | Path, layout: Layout | Literal["auto"] = "auto") -> 
     return scenes
 
 
-def detect_layout(root: str | Path) -> Layout:
+def detect_layout(root: str | Path) -> SceneLayout:
     """The layout of the first scene found under ``root``."""
     return find_scenes(root)[0].layout
 
@@ -512,3 +513,7 @@ def collate_scenes(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         else:
             batch[key] = list(values)
     return batch
+
+
+#: The old names of the scene layouts (``LAYOUTS`` named the output layouts of io.layouts too; deprecated).
+__getattr__ = moved_names(__name__)
