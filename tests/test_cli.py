@@ -268,7 +268,7 @@ def test_failed_object_leaves_nothing_half_written(tmp_path: Path, capsys: pytes
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     """The last writer of an object folder fails: no OUT/<object>, no hidden partial folder; with --overwrite the
     previous result stays whole."""
-    import geoprior.cli.predict as cli
+    import geoprior.predict.outputs as cli  # where the output pipeline writes the preview
 
     obj = write_sphere_object(tmp_path / "in" / "sphere.data", num_images=3)
     out = tmp_path / "out"

@@ -16,34 +16,29 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from geoprior.distributed import gather_all, shard, teardown
 from geoprior.errors import UsageError
 from geoprior.eval.capture import check_object
 from geoprior.eval.runner import find_objects, run_object
-from geoprior.io.atomic import atomic_write, atomic_write_text, commit_folder, staging_folder
+from geoprior.io.atomic import atomic_write, staging_folder
 from geoprior.io.identity import file_identity, finished_record, object_identity
-from geoprior.io.images import read_image, write_error_map, write_tiled_preview
-from geoprior.io.layouts import LAYOUTS, layout_frame, write_layout
-from geoprior.io.lights import write_lights_json, write_lp
+from geoprior.io.images import read_image
+from geoprior.io.layouts import LAYOUTS, layout_frame
 from geoprior.io.meshroom import MESHROOM_WRITERS
 from geoprior.io.objects import PSObject, files_fingerprint, read_image_files, read_object
 from geoprior.io.ownership import (
     PENDING,
-    RESULT_FILE,
-    carry_foreign,
     check_object_names,
-    check_shared_targets,
     overlap,
     owned_outputs,
-    publish_pending,
     refuse_overlap,
 )
 from geoprior.io.sfm import SfmPose, read_sfm, write_view_sfm
 from geoprior.predict import Predictor, select_images
-from geoprior.shading import MIN_IMAGES, THRESHOLDS
+from geoprior.predict.outputs import ObjectFiles, commit_result, shading_record, surface_summary, write_object_files
+from geoprior.shading import MIN_IMAGES
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
 
 from .common import (
@@ -74,7 +69,6 @@ FORMATS = ("png16", "exr", "npy")
 MESHROOM_LAYOUTS = ("meshroom-plugin", "alicevision", "meshroom")
 
 
-_PREVIEW_SIDE = 256
 
 
 def _format_list(text: str) -> list[str]:
@@ -83,16 +77,6 @@ def _format_list(text: str) -> list[str]:
     if bad:
         raise argparse.ArgumentTypeError(f"unknown format(s) {bad}; choose from {', '.join(FORMATS)}")
     return [f for f in formats if f != "png"]  # normal.png is always written
-
-
-def _preview_stack(obj: PSObject, indices: np.ndarray) -> np.ndarray:
-    """Chosen images, scaled to [0, 1] by their common maximum and shrunk to at most 256 px."""
-    images = obj.images[indices]
-    peak = float(images.max()) or 1.0
-    H, W = images.shape[1:3]
-    scale = min(1.0, _PREVIEW_SIDE / max(H, W))
-    size = (max(1, round(W * scale)), max(1, round(H * scale)))
-    return np.stack([cv2.resize(im / peak, size, interpolation=cv2.INTER_AREA) for im in images])
 
 
 def _object_name(folder: Path | SfmPose) -> str:
@@ -206,26 +190,12 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
                         protocol=args.protocol, shading=shading_mode_of(args), lights=args.light_set,
                         ambient_photo=ambient)
     stage = result.refinement
-    albedo = stage.albedo if stage is not None else None  # None unless the stage applied
+    files = ObjectFiles(layout=args.layout, frame=args.frame, formats=tuple(args.format),
+                        intrinsics=_layout_intrinsics(args, result.normals.shape[:2]),
+                        rotation=None if pose is None else pose.rotation,
+                        shared=args.layout == "rnb-neus2" or pose is not None)
     with staging_folder(dest) as tmp:
-        # a shared layout's files (rnb-neus2: OUT/normal/<object>.png) wait in tmp/.pending until result.json,
-        # which records them, is in place: then they are moved out, so a stopped run is still recognised as ours
-        written = [f"../{Path(p).relative_to(tmp / PENDING).as_posix()}" if Path(p).is_absolute() else p
-                   for p in write_layout(tmp, view, result.normals, result.mask, layout=args.layout,
-                                         frame=args.frame, formats=args.format, albedo=albedo,
-                                         root=_shared_root(tmp / PENDING, args),
-                                         intrinsics=_layout_intrinsics(args, result.normals.shape[:2]),
-                                         rotation=None if pose is None else pose.rotation)]
-        if result.error is not None:
-            written.append(write_error_map(tmp / "error.png", result.error, 90.0, mask=result.eval_mask).name)
-            written.append(write_error_map(tmp / "error30.png", result.error, 30.0, mask=result.eval_mask).name)
-        written.append(write_tiled_preview(tmp / "inputs.png", _preview_stack(obj, result.indices)).name)
-        if stage is not None and stage.applied:  # the stage's lights, in the output's frame
-            names = [obj.files[i].name for i in result.indices] if obj.files else [str(i) for i in result.indices]
-            ambient = np.asarray(stage.statistics.get("ambient", np.zeros(len(names))), dtype=np.float64)
-            written.append(write_lights_json(tmp / "lights.json", stage.lights, names, frame=settings["frame"],
-                                             ambient=ambient).name)
-            written.append(write_lp(tmp / "lights.lp", stage.lights, names, frame=settings["frame"]).name)
+        written = write_object_files(tmp, view, obj, result, files)
         surface_record = _write_surface(tmp, obj, result, args) if args.surface else None
         if surface_record is not None and "error" not in surface_record:
             written += surface_record["outputs"]
@@ -252,28 +222,14 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
             "frame": settings["frame"],
             "layout": args.layout,
             "settings": settings,
-            "shading": _shading_record(result.shading, stage),
+            "shading": shading_record(result.shading, stage),
             "capture_findings": [finding.to_json() for finding in capture.findings],
             "lights": settings.get("lights"),
-            "surface": _surface_summary(surface_record),
+            "surface": surface_summary(surface_record),
             "outputs": written + ["result.json"],
         }
-        atomic_write_text(tmp / RESULT_FILE, json.dumps(record, indent=2) + "\n")
-        check_shared_targets(dest, written, owned)
-        if owned is not None:
-            carry_foreign(dest, tmp, owned)  # a user's own files in OUT/<object>/ stay, byte for byte
-        commit_folder(tmp, dest, overwrite=owned is not None)
-    publish_pending(dest)
+        commit_result(tmp, dest, record, owned)
     return record, False
-
-
-def _shared_root(pending: Path, args: argparse.Namespace) -> Path | None:
-    """Where a layout's files shared by every object wait until result.json records them: rnb-neus2's folders, and
-    with --sfm the Meshroom layouts' flat output folder (None: the object's own folder)."""
-    if args.layout == "rnb-neus2" or args.sfm:
-        pending.mkdir(exist_ok=True)
-        return pending
-    return None
 
 
 def _layout_intrinsics(args: argparse.Namespace, shape: tuple[int, int]) -> np.ndarray | None:
@@ -377,15 +333,6 @@ def _check_cameras(cameras: str | None, out: Path, layout: str, count: int) -> b
     return data
 
 
-def _shading_record(mode: str | None, stage: Any) -> dict[str, Any]:
-    """What the uncalibrated stage did, in result.json: its mode, whether its normals were kept, why (the
-    statistic that decided), the statistics it read and the bounds of the auto rule."""
-    if stage is None:
-        return {"mode": mode or "off", "applied": False, "reason": "shading off"}
-    return {"mode": mode, "applied": bool(stage.applied), "reason": stage.reason, "statistics": stage.statistics,
-            "thresholds": dict(getattr(stage, "thresholds", THRESHOLDS)), "albedo": stage.albedo is not None}
-
-
 def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Namespace) -> dict[str, Any]:
     """``predict --surface``: integrate the predicted normals into ``folder`` (coloured by the mean image).
 
@@ -406,15 +353,6 @@ def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Name
         _logger.debug("surface failed", exc_info=True)
         return {"error": f"{type(err).__name__}: {err}"}
     return {**surface.to_json(), "scheme": args.scheme, "outputs": names}
-
-
-def _surface_summary(record: dict[str, Any] | None) -> dict[str, Any] | None:
-    """The surface part of result.json: what ran, or the error that failed it (None without ``--surface``)."""
-    if record is None:
-        return None
-    if "error" in record:
-        return {"error": record["error"]}
-    return {k: record[k] for k in ("method", "scheme", "iterations", "energy", "time_s")}
 
 
 def _cmd_predict(args: argparse.Namespace) -> int:
