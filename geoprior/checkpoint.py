@@ -14,7 +14,7 @@ from torch import Tensor, nn
 from geoprior._moved import moved_names
 
 __all__ = ["CheckpointError", "read_state_dict", "state_dict_from", "strip_prefix", "check_state_dict", "load_strict",
-           "assign_state_dict", "parameters_on_meta", "save_safetensors"]
+           "assign_state_dict", "parameters_on_meta", "safetensors_metadata", "save_safetensors"]
 
 
 _SHOW = 12
@@ -226,15 +226,30 @@ def assign_state_dict(module: nn.Module, state_dict: Mapping[str, Tensor], *, so
 
 
 def save_safetensors(module_or_state: nn.Module | Mapping[str, Tensor], path: str | Path, *,
-                     overwrite: bool = True) -> Path:
-    """Write a state dict as ``.safetensors`` with :func:`geoprior.io.atomic.atomic_write` (whole or not at all)."""
+                     overwrite: bool = True, metadata: Mapping[str, str] | None = None) -> Path:
+    """Write a state dict as ``.safetensors`` with :func:`geoprior.io.atomic.atomic_write` (whole or not at all);
+    ``metadata``: string pairs stored in the file's header (what the weights are, how to run them)."""
     from safetensors.torch import save_file
 
     from geoprior.io.atomic import atomic_write
 
     sd = module_or_state.state_dict() if isinstance(module_or_state, nn.Module) else module_or_state
     tensors = {k: v.detach().contiguous().cpu() for k, v in sd.items()}
-    return atomic_write(path, lambda tmp: save_file(tensors, str(tmp)), overwrite=overwrite)
+    header = {str(k): str(v) for k, v in (metadata or {}).items()} or None
+    return atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=header), overwrite=overwrite)
+
+
+def safetensors_metadata(path: str | Path) -> dict[str, str]:
+    """The string pairs in a ``.safetensors`` file's header ({} for another kind of file, or none stored)."""
+    if Path(path).suffix != ".safetensors" or not Path(path).is_file():
+        return {}
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as handle:
+            return dict(handle.metadata() or {})
+    except Exception as err:  # noqa: BLE001 -- safetensors raises its own error types for a bad header
+        raise CheckpointError(f"{path}: unreadable safetensors header ({err})") from None
 
 
 #: The key filters that moved to the modules owning the keys, at their old names here (deprecated: geoprior._moved).

@@ -61,3 +61,33 @@ def test_predict_reports_a_bad_sidecar_in_one_line(inference, tmp_path: Path, ca
     assert status == 1 and "Traceback" not in stderr
     assert "ckpt.json" in stderr and '"inference"' in stderr
     assert not (tmp_path / "out" / "sphere").exists()
+
+
+def test_weights_carry_their_own_settings(tmp_path: Path, capsys) -> None:
+    """Issue 35: a .safetensors we write holds its preset and inference settings in its header, so a copy without
+    the sidecar runs as the original; where a sidecar beside it says otherwise, the file wins."""
+    import shutil
+
+    from geoprior.checkpoint import safetensors_metadata
+    from geoprior.models import GeoUniPS
+    from geoprior.models.sidecar import SETTINGS_KEY
+
+    src = save_micro_checkpoint(tmp_path / "ckpt.pytmodel")
+    src.with_suffix(".json").write_text(json.dumps({"preset": "micro", "inference": {"max_res": 64, "tile_size": 32},
+                                                    "what": "a micro test model"}))
+    status, _, stderr = run_cli(capsys, "convert", src, tmp_path / "w.safetensors")
+    assert status == 0, stderr
+    stored = json.loads(safetensors_metadata(tmp_path / "w.safetensors")[SETTINGS_KEY])
+    assert stored == {"preset": "micro", "inference": {"max_res": 64, "tile_size": 32}, "what": "a micro test model"}
+    alone = tmp_path / "copy" / "w.safetensors"
+    alone.parent.mkdir()
+    shutil.copy(tmp_path / "w.safetensors", alone)  # the weights without their sidecar
+    model = GeoUniPS.from_pretrained(alone)
+    assert model.preset == "micro" and model.inference_defaults == InferenceDefaults(max_res=64, tile_size=32)
+    alone.with_suffix(".json").write_text(json.dumps({"inference": {"max_res": 128, "pixel_samples": 500}}))
+    settings = read_sidecar(alone)
+    assert settings["inference"] == {"max_res": 64, "tile_size": 32, "pixel_samples": 500}  # the file wins on max_res
+    with pytest.raises(ValueError, match="not a setting"):
+        from geoprior.models.sidecar import settings_metadata
+
+        settings_metadata({"inference": {"speed": "fast"}})

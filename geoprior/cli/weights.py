@@ -10,7 +10,13 @@ from geoprior.checkpoint import read_state_dict, save_safetensors
 from geoprior.errors import UsageError
 from geoprior.hub import KNOWN_WEIGHTS, cached_path, resolve_weights
 from geoprior.models import infer_preset, match_presets
-from geoprior.models.sidecar import closest_preset, problem_summary, read_geounips_state_dict
+from geoprior.models.sidecar import (
+    closest_preset,
+    problem_summary,
+    read_geounips_state_dict,
+    read_sidecar,
+    settings_metadata,
+)
 
 __all__ = ["register"]
 
@@ -23,8 +29,9 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     if not dst.parent.is_dir():
         raise UsageError(f"{dst.parent}: output folder does not exist")
     sd = read_geounips_state_dict(src)
-    preset = infer_preset(sd, preset=args.preset, source=str(src))
-    save_safetensors(sd, dst)
+    notes = read_sidecar(src)  # how to run the weights travels inside the new file, so a copy of it keeps it
+    preset = infer_preset(sd, preset=args.preset, source=str(src), prefer=notes.get("preset"))
+    save_safetensors(sd, dst, metadata=settings_metadata({**notes, "preset": preset}))
     print(f"{src} -> {dst}: {len(sd)} tensors, preset {preset}")
     return 0
 

@@ -19,11 +19,12 @@ import torch
 from torch import Tensor
 
 from ..branches.aggregator import filter_vggt_1b
-from ..checkpoint import CheckpointError, read_state_dict, strip_prefix
+from ..checkpoint import CheckpointError, read_state_dict, safetensors_metadata, strip_prefix
 from ..config import InferenceDefaults
 
-__all__ = ["INFERENCE_KEYS", "InferenceDefaults", "Problems", "check_sidecar", "closest_preset",
-           "filter_geounips_official", "problem_summary", "read_geounips_state_dict", "read_sidecar"]
+__all__ = ["INFERENCE_KEYS", "SETTINGS_KEY", "InferenceDefaults", "Problems", "check_sidecar", "closest_preset",
+           "filter_geounips_official", "problem_summary", "read_geounips_state_dict", "read_sidecar",
+           "settings_metadata"]
 
 Problems = dict[str, tuple[list[str], list[str], list[str]]]
 
@@ -62,12 +63,38 @@ def check_sidecar(data: Any, source: str) -> dict[str, Any]:
     return data
 
 
+#: The safetensors header entry holding what a weights file says about itself: the sidecar's JSON, in the file.
+SETTINGS_KEY = "geoprior"
+
+
+def settings_metadata(settings: Mapping[str, Any]) -> dict[str, str]:
+    """The safetensors header for weights that carry their own settings (``preset``, ``inference``, ``what``):
+    {SETTINGS_KEY: JSON}, checked as a sidecar is (so what is written is what :func:`read_sidecar` takes)."""
+    data = check_sidecar({k: v for k, v in settings.items() if v is not None}, "settings to store in the weights")
+    return {SETTINGS_KEY: json.dumps(data, sort_keys=True)} if data else {}
+
+
 def read_sidecar(checkpoint: str | Path | None) -> dict[str, Any]:
-    """The JSON sidecar ``<stem>.json`` of a checkpoint, or {} when there is none. A malformed or invalid one
-    (:func:`check_sidecar`) raises ValueError naming the file."""
+    """What a checkpoint says about itself: the settings stored in its safetensors header (:data:`SETTINGS_KEY`)
+    over those of the JSON sidecar ``<stem>.json`` beside it (the file wins where both speak; a copy of the file
+    alone keeps them); {} when neither has any. A malformed or invalid one (:func:`check_sidecar`) raises ValueError
+    naming the file."""
     if checkpoint is None:
         return {}
-    path = Path(checkpoint).with_suffix(".json")
+    data = _read_json_sidecar(Path(checkpoint).with_suffix(".json"))
+    stored = safetensors_metadata(checkpoint).get(SETTINGS_KEY)
+    if stored is None:
+        return data
+    where = f"{checkpoint} (safetensors metadata {SETTINGS_KEY!r})"
+    try:
+        embedded = check_sidecar(json.loads(stored), where)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{where}: not JSON ({err})") from None
+    inference = {**data.get("inference", {}), **embedded.get("inference", {})}
+    return {**data, **embedded, **({"inference": inference} if inference else {})}
+
+
+def _read_json_sidecar(path: Path) -> dict[str, Any]:
     if not path.is_file():
         if os.path.lexists(path):
             raise ValueError(f"{path}: the checkpoint's sidecar is not a readable file (a folder or a broken link); "

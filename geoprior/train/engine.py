@@ -33,6 +33,7 @@ from geoprior.checkpoint import save_safetensors
 from geoprior.data import SceneBatchSampler, collate_scenes, derive_seed
 from geoprior.distributed import Process, barrier, setup_process, teardown
 from geoprior.io.atomic import atomic_write_text
+from geoprior.models.sidecar import settings_metadata
 
 from .model_setup import apply_freeze, load_init
 from .run_state import RunState, decide_resume, load_checkpoint, save_checkpoint, seed_all
@@ -99,7 +100,8 @@ def _train(cfg: TrainConfig, proc: Process) -> TrainResult:
                  sum(p.numel() for p in run.model.parameters() if p.requires_grad), proc.world_size)
     _run_steps(run)
     if proc.is_main:
-        save_safetensors(run.model, run.run_dir / "model.safetensors")
+        save_safetensors(run.model, run.run_dir / "model.safetensors",  # the preset travels with the weights
+                         metadata=settings_metadata({"preset": run.cfg.preset}))
         if run.task.export is not None:
             run.task.export(run.model, run.run_dir)
     barrier(proc)
