@@ -247,7 +247,7 @@ def test_ablation_reads_shipped_weights_with_their_sidecar(tmp_path: Path) -> No
 
     torch.manual_seed(0)
     weights = save_safetensors(GeoUniPS.from_preset("micro"), tmp_path / "demo.safetensors")
-    with pytest.raises(FileNotFoundError, match="sidecar"):
+    with pytest.raises(ValueError, match="names no \"preset\""):  # neither in its header nor in a sidecar
         load_run(weights)
     weights.with_suffix(".json").write_text(json.dumps({"preset": "micro", "inference": {"max_res": 48}}))
     model, cfg, note = load_run(weights)
@@ -255,6 +255,12 @@ def test_ablation_reads_shipped_weights_with_their_sidecar(tmp_path: Path) -> No
     scalable = {"preset": "micro", "inference": {"max_res": 512, "tile_size": 32, "scalable": True}}
     weights.with_suffix(".json").write_text(json.dumps(scalable))
     assert load_run(weights)[1].image_size == 32  # trained on 32² tiles: scored at 32², not at the 512² cap
+    from geoprior.models.sidecar import settings_metadata
+
+    (tmp_path / "carried").mkdir()
+    carried = save_safetensors(GeoUniPS.from_preset("micro"), tmp_path / "carried" / "w.safetensors",
+                               metadata=settings_metadata({"preset": "micro", "inference": {"tile_size": 40}}))
+    assert load_run(carried)[1].image_size == 40  # the settings in the file's header, no sidecar (issue 35)
 
 
 def _ddp_worker(rank: int, port: int, data: str, out: str, results: str) -> None:

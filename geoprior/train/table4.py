@@ -78,12 +78,12 @@ def load_run(run_dir: str | Path) -> tuple[nn.Module, TrainConfig, str]:
 
 
 def _load_shipped(path: Path) -> tuple[nn.Module, TrainConfig, str]:
-    sidecar = path.with_suffix(".json")
-    if not path.is_file() or not sidecar.is_file():
-        raise FileNotFoundError(f"{path}: weights or their sidecar {sidecar.name} missing")
-    meta = read_sidecar(path)  # checked: types and ranges, the file named in an error
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such weights file")
+    meta = read_sidecar(path)  # the file's own settings over its sidecar's; checked, the file named in an error
     if "preset" not in meta:
-        raise ValueError(f"{sidecar}: names no \"preset\" (shipped weights name theirs)")
+        raise ValueError(f"{path}: names no \"preset\" in its header or a sidecar {path.with_suffix('.json').name} "
+                         "(shipped weights name theirs)")
     model = GeoUniPS.from_pretrained(path, meta["preset"])
     inference = meta.get("inference", {})
     # The size the weights were trained at: their tile (a model trained on tiles runs on larger images in tiles
