@@ -14,7 +14,7 @@ step: the lights fix the frame. Normals are in the DiLiGenT frame (x right, y up
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -22,7 +22,7 @@ import numpy as np
 from geoprior.io.images import RGB2GRAY_WEIGHTS
 from geoprior.shading.decide import lambertian_residual
 from geoprior.shading.factor import intensity_matrix, solve_normals, unit
-from geoprior.shading.stage import _albedo  # the uncalibrated stage's per-channel albedo, on our lights
+from geoprior.shading.stage import StageResult, _albedo  # the uncalibrated stage's albedo fit and result
 
 __all__ = ["CALIBRATED_THRESHOLDS", "MIN_CALIBRATED_IMAGES", "CalibratedResult", "calibrated_ps"]
 
@@ -34,7 +34,7 @@ CALIBRATED_THRESHOLDS = {"lambertian_residual": 0.25, "fitted_fraction": 0.5}
 
 
 @dataclass(frozen=True)
-class CalibratedResult:
+class CalibratedResult(StageResult):
     """normals [H, W, 3] float32 unit on ``mask`` (the prior's unless ``applied``; where applied, the prior's at
     pixels not ``fitted``); mask [H, W] bool: the input mask where the prior is a finite non-zero normal, and
     where applied also where the images decide (``fitted``); albedo
@@ -42,15 +42,6 @@ class CalibratedResult:
     bool: pixels the images decide; applied, reason: whether the stage's normals were kept and why; statistics:
     what the decision read (lambertian_residual, fitted_fraction) and the fit's (inlier_fraction, change_deg from
     the prior, images_used)."""
-
-    normals: np.ndarray
-    mask: np.ndarray
-    albedo: np.ndarray | None
-    lights: np.ndarray
-    fitted: np.ndarray
-    applied: bool
-    reason: str
-    statistics: dict[str, Any] = field(default_factory=dict)
 
     @property
     def thresholds(self) -> dict[str, float]:

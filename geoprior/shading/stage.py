@@ -124,7 +124,23 @@ def _resolve(matrix: IntensityMatrix, fit: Factorisation, target: np.ndarray, va
 
 
 @dataclass(frozen=True)
-class UncalibratedResult:
+class StageResult:
+    """What a shading stage returns (the uncalibrated one, :class:`UncalibratedResult`; the calibrated one,
+    :class:`~geoprior.shading.calibrated.CalibratedResult`): normals [H, W, 3], mask [H, W], albedo [H, W, 3] or
+    None, lights [K, 3], fitted [H, W], applied, reason, statistics (each subclass says what they hold)."""
+
+    normals: np.ndarray
+    mask: np.ndarray
+    albedo: np.ndarray | None
+    lights: np.ndarray
+    fitted: np.ndarray
+    applied: bool
+    reason: str
+    statistics: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class UncalibratedResult(StageResult):
     """normals [H, W, 3] float32 unit on ``mask`` (the prior's unless ``applied``); mask [H, W] bool: the input
     mask where the prior is a finite non-zero normal; albedo [H, W, 3] float32 (the 99th percentile over the
     fitted pixels = 1; None unless applied); lights [K, 3] light vectors of the resolved fit (direction x
@@ -135,15 +151,6 @@ class UncalibratedResult:
     from the prior, images_used; rank, rank_reason, ambient_share [K], ambient [K] (lights' units, when applied),
     ambient_photo; frame: the candidate frames' scores (:mod:`.frame`); light_direction_variation_deg,
     light_strength_variation, near_light (:mod:`.near`))."""
-
-    normals: np.ndarray
-    mask: np.ndarray
-    albedo: np.ndarray | None
-    lights: np.ndarray
-    fitted: np.ndarray
-    applied: bool
-    reason: str
-    statistics: dict[str, Any] = field(default_factory=dict)
 
     @property
     def depth_scale(self) -> float:
