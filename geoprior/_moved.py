@@ -82,6 +82,10 @@ MOVED_NAMES: dict[str, dict[str, str]] = {
     "geoprior.data.scenes": {"LAYOUTS": "geoprior.data.scenes:SCENE_LAYOUTS",  # io.layouts.LAYOUTS is the output's
                              "Layout": "geoprior.data.scenes:SceneLayout"},
     "geoprior.data": {"LAYOUTS": "geoprior.data.scenes:SCENE_LAYOUTS"},
+    "geoprior.render.scene": {  # render/scene.py held the variant probe, the sampling and the rendering
+        **{name: "geoprior.render.renderer" for name in ("RenderResult", "build_mitsuba_scene", "mitsuba_shapes",
+                                                         "render_scene", "scale_images")},
+        "AUTO_VARIANTS": "geoprior.render.variants", "choose_variant": "geoprior.render.variants"},
     # every command's handler is named _cmd_<command>; the public "run" of three of them was the odd one out
     "geoprior.cli.render": {"run": "geoprior.cli.render:_cmd_render"},
     "geoprior.cli.train": {"run": "geoprior.cli.train:_cmd_train"},

@@ -120,7 +120,7 @@ def _modules_using(names: set[str]) -> set[str]:
 
 def test_modules_using_an_extra_are_the_ones_architecture_names() -> None:
     using = _modules_using(set(EXTRA_MODULES))
-    assert "geoprior.render.scene" in using and "geoprior.surface.linear" in using
+    assert "geoprior.render.renderer" in using and "geoprior.surface.linear" in using
     assert using == _named_in_architecture() - {"geoprior.extras"}
 
 

@@ -234,7 +234,7 @@ def test_procedural_shapes_are_valid() -> None:
 
 
 def test_load_obj_and_ply(tmp_path: Path) -> None:
-    from geoprior.render.scene import choose_variant
+    from geoprior.render.variants import choose_variant
 
     choose_variant(VARIANT)
     mesh = make_shape("blob", np.random.default_rng(1))

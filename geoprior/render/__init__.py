@@ -6,21 +6,10 @@ Layout written by :func:`render_dataset`: see :mod:`geoprior.render.writer`.
 from geoprior.render.camera import Camera, fov_from_focal, frame_camera, sample_focal
 from geoprior.render.lights import Light, environment_image, sample_lighting
 from geoprior.render.materials import Material, Texture, sample_material, texture_image
-from geoprior.render.scene import (
-    RenderConfig,
-    RenderResult,
-    SceneObject,
-    SceneSpec,
-    build_mitsuba_scene,
-    choose_variant,
-    mitsuba_shapes,
-    render_scene,
-    sample_scene,
-    scale_images,
-    scene_rng,
-    tessellation_for,
-)
+from geoprior.render.renderer import RenderResult, build_mitsuba_scene, mitsuba_shapes, render_scene, scale_images
+from geoprior.render.scene import RenderConfig, SceneObject, SceneSpec, sample_scene, scene_rng, tessellation_for
 from geoprior.render.shapes import PROCEDURAL_SHAPES, TriMesh, load_mesh, make_shape, sphere
+from geoprior.render.variants import choose_variant
 from geoprior.render.writer import (
     parse_shard,
     render_dataset,

@@ -49,17 +49,10 @@ import numpy as np
 
 from geoprior.io.atomic import commit_folder
 from geoprior.io.normal_maps import encode_normal_map, write_normal_exr
-from geoprior.render.scene import (
-    RenderConfig,
-    RenderResult,
-    SceneSpec,
-    choose_variant,
-    render_scene,
-    sample_scene,
-    scale_images,
-    scene_rng,
-)
+from geoprior.render.renderer import RenderResult, render_scene, scale_images
+from geoprior.render.scene import RenderConfig, SceneSpec, sample_scene, scene_rng
 from geoprior.render.sensor import SensorModel, apply_sensor
+from geoprior.render.variants import choose_variant
 
 __all__ = [
     "FORMAT",
