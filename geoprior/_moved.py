@@ -79,9 +79,11 @@ MOVED_NAMES: dict[str, dict[str, str]] = {
     "geoprior.io.images": {name: "geoprior.io.normal_maps" for name in (  # the one home of the normal-map codec
         "NormalMap", "decode_normal_map", "encode_normal_map", "read_normal_map", "read_normals", "write_normal_exr",
         "write_normal_npy", "write_normal_png")},
-    "geoprior.data.scenes": {"LAYOUTS": "geoprior.data.scenes:SCENE_LAYOUTS",  # io.layouts.LAYOUTS is the output's
-                             "Layout": "geoprior.data.scenes:SceneLayout"},
-    "geoprior.data": {"LAYOUTS": "geoprior.data.scenes:SCENE_LAYOUTS"},
+    "geoprior.data.scenes": {  # finding scene folders is data/scene_files.py; io.layouts.LAYOUTS is the output's
+        "LAYOUTS": "geoprior.data.scene_files:SCENE_LAYOUTS", "Layout": "geoprior.data.scene_files:SceneLayout",
+        **{name: "geoprior.data.scene_files" for name in ("SCENE_LAYOUTS", "SceneLayout", "detect_layout",
+                                                          "split_scenes")}},
+    "geoprior.data": {"LAYOUTS": "geoprior.data.scene_files:SCENE_LAYOUTS"},
     "geoprior.render.scene": {  # render/scene.py held the variant probe, the sampling and the rendering
         **{name: "geoprior.render.renderer" for name in ("RenderResult", "build_mitsuba_scene", "mitsuba_shapes",
                                                          "render_scene", "scale_images")},

@@ -2,21 +2,15 @@
 from geoprior._moved import moved_names
 
 from .augment import Dihedral, choose_images, normalise_intensity, pick_normalisation, random_channel_order
+from .scene_files import MAP_CHANNELS, SCENE_LAYOUTS, SceneFiles, derive_seed, detect_layout, find_scenes, split_scenes
 from .scenes import (
-    MAP_CHANNELS,
-    SCENE_LAYOUTS,
     PSMixDataset,
     PSPerpDataset,
     PSWildDataset,
     SceneBatchSampler,
     SceneDataset,
-    SceneFiles,
     SceneKey,
     collate_scenes,
-    derive_seed,
-    detect_layout,
-    find_scenes,
-    split_scenes,
 )
 
 __all__ = [
