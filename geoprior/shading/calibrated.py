@@ -22,7 +22,7 @@ import numpy as np
 from geoprior.io.images import RGB2GRAY_WEIGHTS
 from geoprior.shading.decide import lambertian_residual
 from geoprior.shading.factor import intensity_matrix, solve_normals, unit
-from geoprior.shading.stage import StageResult, _albedo  # the uncalibrated stage's albedo fit and result
+from geoprior.shading.stage import StageResult, _albedo, usable_prior  # the uncalibrated stage's albedo fit and result
 
 __all__ = ["CALIBRATED_THRESHOLDS", "MIN_CALIBRATED_IMAGES", "CalibratedResult", "calibrated_ps"]
 
@@ -166,18 +166,14 @@ def calibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, light
     if mode not in ("auto", "on"):
         raise ValueError(f"mode must be 'auto' or 'on', got {mode!r}")
     num, height, width = images.shape[:3]
-    valid = mask & np.isfinite(prior).all(axis=-1) & (np.linalg.norm(np.nan_to_num(prior), axis=-1) > 0)
-    target = np.zeros((height, width, 3))
-    target[valid] = unit(prior[valid])
+    valid, target = usable_prior(mask, prior)
     directions = unit(directions)
     grey_strength = (intensities @ RGB2GRAY_WEIGHTS if intensities is not None and intensities.ndim == 2
                      else intensities if intensities is not None else np.ones(num))
     lights_out = (directions * grey_strength[:, None]).astype(np.float32)
 
     def keep(reason: str, stats: dict[str, Any] | None = None, fitted: np.ndarray | None = None) -> CalibratedResult:
-        fitted_map = np.zeros((height, width), bool) if fitted is None else fitted
-        return CalibratedResult(target.astype(np.float32), valid, None, lights_out, fitted_map, False, reason,
-                                stats or {})
+        return CalibratedResult.prior_kept(target, valid, lights_out, reason, stats, fitted)
 
     if num < MIN_CALIBRATED_IMAGES:
         return keep(f"needs at least {MIN_CALIBRATED_IMAGES} images, got {num}")

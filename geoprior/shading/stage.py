@@ -138,6 +138,23 @@ class StageResult:
     reason: str
     statistics: dict[str, Any] = field(default_factory=dict)
 
+    @classmethod
+    def prior_kept(cls, prior: np.ndarray, valid: np.ndarray, lights: np.ndarray, reason: str,
+                   statistics: dict[str, Any] | None = None, fitted: np.ndarray | None = None) -> StageResult:
+        """The stage's answer when it keeps the prior: normals = ``prior`` [H, W, 3] (unit on ``valid``), no
+        albedo, ``fitted`` [H, W] (default none), not applied, and why."""
+        fitted = np.zeros(valid.shape, bool) if fitted is None else fitted
+        return cls(prior.astype(np.float32), valid, None, lights, fitted, False, reason, statistics or {})
+
+
+def usable_prior(mask: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(valid [H, W]: the mask where the prior is a finite non-zero normal, the prior made unit there and 0
+    elsewhere [H, W, 3] float64): what both stages start from and keep when they do not apply."""
+    valid = mask & np.isfinite(prior).all(axis=-1) & (np.linalg.norm(np.nan_to_num(prior), axis=-1) > 0)
+    target = np.zeros(prior.shape[:2] + (3,))
+    target[valid] = unit(prior[valid])
+    return valid, target
+
 
 @dataclass(frozen=True)
 class UncalibratedResult(StageResult):
@@ -227,15 +244,11 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         raise ValueError(f"mode must be 'auto' or 'on', depth_scale 'prior' or 'highlights' and rank 'auto', 3 or 4, "
                          f"got {mode!r}, {depth_scale!r}, {rank!r}")
     num, height, width = images.shape[:3]
-    valid = mask & np.isfinite(prior).all(axis=-1) & (np.linalg.norm(np.nan_to_num(prior), axis=-1) > 0)
-    target = np.zeros((height, width, 3))
-    target[valid] = unit(prior[valid])
+    valid, target = usable_prior(mask, prior)
     lights_none = np.full((num, 3), np.nan, np.float32)
 
     def keep(reason: str, stats: dict[str, Any] | None = None, fitted: np.ndarray | None = None) -> UncalibratedResult:
-        fitted_map = np.zeros((height, width), bool) if fitted is None else fitted
-        return UncalibratedResult(target.astype(np.float32), valid, None, lights_none, fitted_map, False, reason,
-                                  stats or {})
+        return UncalibratedResult.prior_kept(target, valid, lights_none, reason, stats, fitted)
 
     if num < MIN_IMAGES:
         return keep(f"needs at least {MIN_IMAGES} images, got {num}")
