@@ -7,7 +7,7 @@ import json
 import os
 import random
 import socket
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -196,6 +196,18 @@ def tiny_config(data: Path, out: Path, **overrides) -> TrainConfig:
                   "num_threads": 1}
     base.update(overrides)
     return TrainConfig(**base)
+
+
+def start_ranks(worker: Callable[..., None], args: tuple, nprocs: int = 2) -> None:
+    """Run ``worker(rank, *args)`` for each rank in its own fresh interpreter, as torchrun would, and wait.
+
+    Spawned, not forked: a forked child inherits its parent's autograd engine, and once an earlier test in the same
+    pytest worker has started the engine's threads, every backward in a forked child fails ("Unable to handle
+    autograd's threading in combination with fork-based multiprocessing"). Which tests ran before depends on how
+    pytest-xdist shares them out, so only a fresh interpreter makes these tests independent of the others."""
+    import torch.multiprocessing as mp
+
+    mp.start_processes(worker, args=args, nprocs=nprocs, join=True, start_method="spawn")
 
 
 def free_port() -> int:

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
-import torch.multiprocessing as mp
-from helpers import free_port, preserved_global_state, write_perp_scenes
+from helpers import free_port, preserved_global_state, start_ranks, write_perp_scenes
 from torch.nn.parallel import DistributedDataParallel
 
 from geoprior.data import SceneBatchSampler, SceneDataset, collate_scenes, derive_seed, find_scenes
@@ -68,9 +67,7 @@ def test_two_gloo_processes_match_one_process(tmp_path: Path) -> None:
     data = write_perp_scenes(tmp_path / "data", 4)
     results = tmp_path / "results"
     results.mkdir()
-    # fork: the workers inherit the imported modules (a spawned interpreter spends seconds importing geoprior)
-    mp.start_processes(_worker, args=(free_port(), str(data), str(tmp_path / "ddp"), str(results)), nprocs=WORLD,
-                       join=True, start_method="fork")
+    start_ranks(_worker, (free_port(), str(data), str(tmp_path / "ddp"), str(results)), WORLD)
 
     ranks = [torch.load(results / f"grads_{r}.pt", weights_only=True) for r in range(WORLD)]
     assert torch.equal(ranks[0]["grads"], ranks[1]["grads"])  # all-reduced

@@ -278,13 +278,11 @@ def _ddp_worker(rank: int, port: int, data: str, out: str, results: str) -> None
 
 
 def test_geometry_task_trains_under_ddp(data_root: Path, tmp_path: Path) -> None:
-    import torch.multiprocessing as mp
-    from helpers import free_port
+    from helpers import free_port, start_ranks
 
     results = tmp_path / "results"
     results.mkdir()
-    mp.start_processes(_ddp_worker, args=(free_port(), str(data_root), str(tmp_path / "ddp"), str(results)),
-                       nprocs=2, join=True, start_method="fork")
+    start_ranks(_ddp_worker, (free_port(), str(data_root), str(tmp_path / "ddp"), str(results)))
     params = [torch.load(results / f"params_{r}.pt", weights_only=True) for r in range(2)]
     assert all(torch.equal(params[0][k], params[1][k]) for k in params[0])  # averaged gradients: no drift
     torch.manual_seed(3)

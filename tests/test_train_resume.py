@@ -20,8 +20,7 @@ from typing import Any
 import pytest
 import torch
 import torch.distributed as dist
-import torch.multiprocessing as mp
-from helpers import free_port, preserved_global_state, write_perp_scenes
+from helpers import free_port, preserved_global_state, start_ranks, write_perp_scenes
 from torch.multiprocessing.spawn import ProcessExitedException
 
 import geoprior
@@ -104,14 +103,13 @@ def _ddp_worker(rank: int, port: int, data: str, out: str, kill_at: int, resume:
             if run.step == kill_at:  # both ranks, right after the checkpoint is on disk: no clean-up runs
                 os.kill(os.getpid(), signal.SIGKILL)
 
-        engine.save_checkpoint = save_then_die  # this forked child's copy only
+        engine.save_checkpoint = save_then_die  # this child's copy only
     train(_ddp_config(Path(data), Path(out), batch_size=1, resume=resume))
     dist.destroy_process_group()
 
 
 def _two_processes(data: Path, out: Path, *, kill_at: int = 0, resume: bool = False) -> None:
-    mp.start_processes(_ddp_worker, args=(free_port(), str(data), str(out), kill_at, resume), nprocs=2,
-                       join=True, start_method="fork")
+    start_ranks(_ddp_worker, (free_port(), str(data), str(out), kill_at, resume))
 
 
 def test_two_process_run_killed_after_a_checkpoint_resumes_exactly(tmp_path: Path) -> None:
