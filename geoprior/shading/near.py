@@ -8,11 +8,14 @@ light gives the same vector in every quarter, up to the fit's noise, a near one 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from geoprior.shading.factor import solve_lights, unit
+from geoprior.shading.factor import solve3, solve_lights, unit
 
-__all__ = ["NEAR_DIRECTION_DEG", "NEAR_STRENGTH", "light_variation"]
+__all__ = ["NEAR_DIRECTION_DEG", "NEAR_STRENGTH", "NearLights", "light_variation", "point_light_field",
+           "refine_near_lights"]
 
 #: The lights count as near when the quarters' lights differ by more than this angle (median over images) or
 #: their strengths by more than NEAR_STRENGTH (max / min - 1, median over images). DiLiGenT's ball, cat and
@@ -49,3 +52,102 @@ def light_variation(intensity: np.ndarray, b: np.ndarray, inliers: np.ndarray, p
     direction, spread = float(np.median(angle)), float(np.median(ratio))
     return {"light_direction_variation_deg": direction, "light_strength_variation": spread,
             "near_light": bool(direction > NEAR_DIRECTION_DEG or spread > NEAR_STRENGTH), "quarters": len(found)}
+
+
+@dataclass(frozen=True)
+class NearLights:
+    """A near-light refit: b [P, 3] pseudo-normals under the point lights, positions [K, 3] of the lamps (pixels,
+    x right, y up, z toward the camera, from the fitted pixels' centroid on the plane z = 0; NaN where an image
+    had too few inliers), strengths [K] (intensity at one pixel's distance), residual_before / residual_after
+    (relative squared residual of the distant and the point-light model on the inliers), iterations."""
+
+    b: np.ndarray
+    positions: np.ndarray
+    strengths: np.ndarray
+    residual_before: float
+    residual_after: float
+    iterations: int
+
+
+def point_light_field(positions: np.ndarray, strengths: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Light vectors [P, K, 3] at ``points`` [P, 3] of lamps at ``positions`` [K, 3] of ``strengths`` [K]:
+    strength (s - x) / |s - x|^3 (inverse-square fall-off, the direction toward the lamp)."""
+    towards = positions[None] - points[:, None]  # [P, K, 3]
+    distance = np.linalg.norm(towards, axis=-1, keepdims=True)
+    return strengths[None, :, None] * towards / np.maximum(distance, 1e-9) ** 3
+
+
+def _lamp_steps(values: np.ndarray, weights: np.ndarray, b: np.ndarray, points: np.ndarray, lamps: np.ndarray,
+                lowest: float, steps: int = 3) -> np.ndarray:
+    """Damped Gauss-Newton steps on every image's lamp at once: lamps [K, 4] (x, y, z, strength) fitted to
+    ``values`` [N, K] (``weights`` [N, K]) as strength b . (s - x) / |s - x|^3; z is kept at ``lowest`` or above
+    (in front of the object)."""
+    damping = np.full(len(lamps), 1e-3)
+
+    def cost(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        towards = theta[None, :, :3] - points[:, None]  # [N, K, 3]
+        distance = np.maximum(np.linalg.norm(towards, axis=-1), 1e-9)
+        facing = np.einsum("ni,nki->nk", b, towards)
+        residual = theta[None, :, 3] * facing / distance**3 - values
+        return np.sum(weights * residual**2, axis=0), residual, towards, distance
+
+    current, residual, towards, distance = cost(lamps)
+    for _ in range(steps):
+        facing = np.einsum("ni,nki->nk", b, towards)
+        d_position = lamps[None, :, 3, None] * (b[:, None] / distance[..., None] ** 3
+                                                - 3 * (facing / distance**5)[..., None] * towards)
+        jacobian = np.concatenate([d_position, (facing / distance**3)[..., None]], axis=-1)  # [N, K, 4]
+        gram = np.einsum("nk,nki,nkj->kij", weights, jacobian, jacobian)
+        rhs = -np.einsum("nk,nk,nki->ki", weights, residual, jacobian)
+        scaled = gram + (damping[:, None, None] * np.diagonal(gram, axis1=1, axis2=2)[:, :, None]) * np.eye(4)
+        trial = lamps + np.linalg.solve(scaled + 1e-12 * np.eye(4), rhs[..., None])[..., 0]
+        trial[:, 2] = np.maximum(trial[:, 2], lowest)
+        found, trial_residual, trial_towards, trial_distance = cost(trial)
+        better = found < current
+        lamps = np.where(better[:, None], trial, lamps)
+        damping = np.where(better, damping / 3, damping * 10)
+        current = np.where(better, found, current)
+        residual = np.where(better[None], trial_residual, residual)
+        towards = np.where(better[None, :, None], trial_towards, towards)
+        distance = np.where(better[None], trial_distance, distance)
+    return lamps
+
+
+def refine_near_lights(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray, inliers: np.ndarray,
+                       positions: np.ndarray, *, iterations: int = 20, tol: float = 1e-3, start_distance: float = 10.0,
+                       max_pixels: int = 4000) -> NearLights:
+    """The fit with a lamp per image instead of a distant light: intensity [P, K], resolved b [P, 3] and
+    lights [3, K] (the start), inliers [P, K], pixel positions [P, 2] (x right, y up). Alternates each image's
+    lamp (position and strength: damped Gauss-Newton on an even subsample of ``max_pixels`` pixels, started
+    ``start_distance`` object radii away along its distant light) and each pixel's b under the lamps' light at
+    its position on the plane z = 0, until the residual improves by less than ``tol`` (relative) or after
+    ``iterations``. A point light has no GBR ambiguity, so the alternation also moves the frame toward the
+    lamps' one."""
+    centre = positions.mean(axis=0)
+    points = np.concatenate([positions - centre, np.zeros((len(positions), 1))], axis=1)
+    radius = max(float(np.sqrt(len(positions) / np.pi)), 1.0)
+    weights = inliers.astype(np.float64)
+    total = float(np.sum(weights * intensity**2)) or 1.0
+    before = float(np.sum(weights * (intensity - b @ lights) ** 2)) / total
+    strength = np.linalg.norm(lights, axis=0)
+    distance = start_distance * radius
+    lamps = np.concatenate([unit(lights.T) * distance, (strength * distance**2)[:, None]], axis=1)  # [K, 4]
+    sample = np.linspace(0, len(points) - 1, min(len(points), max_pixels)).astype(int)  # an even subsample
+    usable = inliers.sum(axis=0) >= 16
+    lamps[~usable] = np.nan
+    residual, done = before, 0
+    for done in range(1, iterations + 1):
+        lamps[usable] = _lamp_steps(intensity[sample][:, usable], weights[sample][:, usable], b[sample],
+                                    points[sample], lamps[usable], 0.1 * radius)
+        field = point_light_field(lamps[usable, :3], lamps[usable, 3], points)  # [P, K', 3]
+        w = weights[:, usable]
+        gram = np.einsum("pk,pki,pkj->pij", w, field, field)
+        b = solve3(gram, np.einsum("pk,pk,pki->pi", w, intensity[:, usable], field))
+        model = np.einsum("pi,pki->pk", b, field)
+        new = float(np.sum(w * (intensity[:, usable] - model) ** 2)) / total
+        if residual - new < tol * residual:
+            residual = new
+            break
+        residual = new
+    positions_out = lamps[:, :3] + np.array([centre[0], centre[1], 0.0])
+    return NearLights(b, positions_out, lamps[:, 3], before, residual, done)

@@ -9,7 +9,7 @@ at +z.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -20,7 +20,7 @@ from geoprior.shading.factor import Factorisation, IntensityMatrix, factorise, i
 from geoprior.shading.frame import PLANE_SHARE, Plane, frame_scores, plane_gbr, support_plane
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
 from geoprior.shading.ldr import ldr_depth_scale
-from geoprior.shading.near import light_variation
+from geoprior.shading.near import light_variation, refine_near_lights
 
 __all__ = ["AMBIENT_SHARE", "MIN_IMAGES", "MIN_PIXELS", "UncalibratedResult", "uncalibrated_ps"]
 
@@ -121,6 +121,28 @@ def _resolve(matrix: IntensityMatrix, fit: Factorisation, target: np.ndarray, va
                  lambertian_residual=lambertian_residual(matrix.intensity[fitted][:, fit.images], b[fitted],
                                                          lights[:, fit.images]))
     return _Resolved(fit, fitted, fitted_map, stats, None, b, lights, normals)
+
+
+def _near_corrected(matrix: IntensityMatrix, best: _Resolved, valid: np.ndarray) -> _Resolved:
+    """``best`` with each image's light refitted as a lamp near the object (:func:`.near.refine_near_lights`)
+    when that explains the images better than distant lights; ``stats["near_correction"]`` says what was done."""
+    rows, used = best.fitted, best.fit.images
+    image_rows, columns = np.nonzero(valid)
+    positions = np.stack([columns, -image_rows], axis=1)[rows].astype(np.float64)
+    near = refine_near_lights(matrix.intensity[rows][:, used], best.b[rows], best.lights[:, used],
+                              best.fit.inliers[rows][:, used], positions)
+    applied = near.residual_after < near.residual_before
+    lamps: list[list[float] | None] = [None] * len(used)  # per image, in pixels; None where it was not fitted
+    for index, position in zip(np.flatnonzero(used), near.positions):
+        lamps[index] = None if np.isnan(position).any() else [round(float(v), 2) for v in position]
+    record = {"applied": bool(applied), "iterations": near.iterations, "residual_distant": near.residual_before,
+              "residual_near": near.residual_after, "lamp_positions": lamps}
+    if not applied:
+        return replace(best, stats={**best.stats, "near_correction": record})
+    b = best.b.copy()
+    b[rows] = near.b
+    normals = np.where(rows[:, None], unit(b), best.normals)
+    return replace(best, b=b, normals=normals, stats={**best.stats, "near_correction": record})
 
 
 @dataclass(frozen=True)
@@ -267,6 +289,8 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         matrix = remove_ambient(matrix, ambient, dark=dark)
         fit = factorise(matrix, target[valid])
     best = _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)
+    if best.b is not None and best.stats.get("near_light"):
+        best = _near_corrected(matrix, best, valid)
     if chosen == 4 and best.b is not None:  # the residual of ambient + direct against the images themselves
         rows, used = best.fitted, best.fit.images
         direct = np.clip(best.b[rows] @ best.lights[:, used], 0, None)
