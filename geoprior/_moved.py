@@ -1,6 +1,7 @@
 """Every old path of geoprior 0.1, kept through 0.2 with a FutureWarning and removed in 0.3 (CHANGELOG.md).
 
-The one deprecation mechanism of the package, for the three kinds of old path:
+The one deprecation mechanism of the distribution (``geoprior`` and ``geoprior_adapters``, released together),
+for the three kinds of old path:
 
 - a module that moved (:data:`MOVED`): ``import geoprior.context`` warns and gives the module at its new path, the
   same object (``geoprior.context is geoprior.decoder.context``), so monkeypatching either name patches both; a
@@ -92,6 +93,10 @@ MOVED_NAMES: dict[str, dict[str, str]] = {
     "geoprior.cli.render": {"run": "geoprior.cli.render:_cmd_render"},
     "geoprior.cli.train": {"run": "geoprior.cli.train:_cmd_train"},
     "geoprior.cli.ablation": {"run": "geoprior.cli.ablation:_cmd_ablation"},
+    # the adapters' test stand-ins live in their test support package (as torch.testing), not beside the adapters
+    "geoprior_adapters.lino_unips": {"LinoUniPSStandIn": "geoprior_adapters.testing"},
+    "geoprior_adapters.uni_msps": {"UniMSPSStandIn": "geoprior_adapters.testing",
+                                   "UniMSPSDriverStandIn": "geoprior_adapters.testing"},
 }
 
 

@@ -11,7 +11,8 @@ from adapters_util import check_freezing_policy, check_training_step, flags, rea
 
 from geoprior.checkpoint import CheckpointError
 from geoprior_adapters import load_grafted, save_grafted
-from geoprior_adapters.lino_unips import DECODER_PREFIXES, LinoUniPSStandIn, filter_lino_unips, graft, load_lino_unips
+from geoprior_adapters.lino_unips import DECODER_PREFIXES, filter_lino_unips, graft, load_lino_unips
+from geoprior_adapters.testing import LinoUniPSStandIn
 
 RES, PATCH, GEO = 24, 12, 28  # 2x2 polyphase sub-images of 12² (canonical 6); geometry at 28 = 2 x 14 patches
 

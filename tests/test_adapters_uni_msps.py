@@ -9,14 +9,8 @@ from adapters_util import check_freezing_policy, check_training_step, flags
 from geoprior.branches import GeometryBranch
 from geoprior.checkpoint import CheckpointError
 from geoprior_adapters import load_grafted, save_grafted
-from geoprior_adapters.uni_msps import (
-    SITES,
-    UniMSPSDriverStandIn,
-    UniMSPSStandIn,
-    filter_uni_msps,
-    graft,
-    load_uni_msps,
-)
+from geoprior_adapters.testing import UniMSPSDriverStandIn, UniMSPSStandIn
+from geoprior_adapters.uni_msps import SITES, filter_uni_msps, graft, load_uni_msps
 
 RES, GEO_RES = 32, 28
 SMALL = (8, 16, 32, 64)  # reduced widths keep the weight files of the checkpoint tests small

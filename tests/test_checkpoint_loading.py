@@ -7,8 +7,9 @@ from torch import nn
 
 from geoprior import CheckpointError, GeometryBranch, GeoUniPS
 from geoprior.checkpoint import assign_state_dict, load_strict, parameters_on_meta, read_state_dict, save_safetensors
-from geoprior_adapters.lino_unips import LinoUniPSStandIn, load_lino_unips
+from geoprior_adapters.lino_unips import load_lino_unips
 from geoprior_adapters.sdm_unips import SDMUniPSNet, load_sdm_unips
+from geoprior_adapters.testing import LinoUniPSStandIn
 
 
 @pytest.fixture(scope="module")

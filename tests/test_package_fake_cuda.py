@@ -264,7 +264,8 @@ def _devices(out) -> set:
 
 
 def test_uni_msps_graft_on_cuda(geometry, fake_cuda):
-    from geoprior_adapters.uni_msps import UniMSPSStandIn, graft
+    from geoprior_adapters.testing import UniMSPSStandIn
+    from geoprior_adapters.uni_msps import graft
 
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(2)
@@ -281,23 +282,24 @@ def test_lino_unips_graft_on_cuda(geometry, monkeypatch):
     import numpy as np
 
     import geoprior_adapters.lino_unips as lino
+    from geoprior_adapters.testing import LinoUniPSStandIn
 
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(2)
     batch = {"imgs": torch.rand(1, 3, 56, 56, 3, generator=g) + 0.1, "mask": torch.zeros(1, 1, 56, 56)}
     batch["mask"][..., 22:32, 24:34] = 1
-    model = lino.graft(lino.LinoUniPSStandIn(pixel_samples=32, patch_size=28).eval(), copy.deepcopy(geometry),
+    model = lino.graft(LinoUniPSStandIn(pixel_samples=32, patch_size=28).eval(), copy.deepcopy(geometry),
                        geometry_resolution=28).eval()
     # The host orders pixels on the host (numpy RNG over mask.cpu().numpy(), as upstream): record that order in a
     # real run, then replay it on the fake device, where a mask has no data to read.
-    original, orders = lino.LinoUniPSStandIn._pixel_order, []
-    monkeypatch.setattr(lino.LinoUniPSStandIn, "_pixel_order",
+    original, orders = LinoUniPSStandIn._pixel_order, []
+    monkeypatch.setattr(LinoUniPSStandIn, "_pixel_order",
                         staticmethod(lambda mask: orders.append(original(mask)) or orders[-1]))
     np.random.seed(3)
     with torch.no_grad():
         model(batch)  # real run: one pixel order per sub-image
     assert orders
-    monkeypatch.setattr(lino.LinoUniPSStandIn, "_pixel_order", staticmethod(lambda mask: orders.pop(0)))
+    monkeypatch.setattr(LinoUniPSStandIn, "_pixel_order", staticmethod(lambda mask: orders.pop(0)))
     fake = FakeCuda()
     with fake, torch.no_grad():
         model = model.to(CUDA)
