@@ -3,12 +3,15 @@
 Every import counts, at module level or inside a function (and under ``TYPE_CHECKING``), except the
 ``if __name__ == "__main__":`` block of a script, which runs only as ``python -m`` and is no dependency of the
 module. ``from package import name`` depends on ``package.name`` when that is a module, else on ``package``.
+
+The same two counts by an outside tool, grimp (the import graph behind import-linter, the ``test`` extra), which
+reads every import statement of a module, a ``__main__`` block's too: 0 cycles and 0 upward imports by both.
 """
 
 from __future__ import annotations
 
 import ast
-import sys
+import importlib.util
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -136,17 +139,17 @@ def test_no_import_points_up_or_across_a_layer() -> None:
     assert not wrong, "imports against the layers of docs/architecture.md:\n" + "\n".join(wrong)
 
 
-def _cycles() -> list[list[str]]:
-    """Strongly connected components of more than one module (Tarjan, iterative)."""
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan, iterative) of ``graph``: module -> imports."""
     index: dict[str, int] = {}
     low: dict[str, int] = {}
     stack: list[str] = []
     on_stack: set[str] = set()
     found = []
-    for root in GRAPH:
+    for root in graph:
         if root in index:
             continue
-        work = [(root, iter(sorted(GRAPH[root])))]
+        work = [(root, iter(sorted(graph[root])))]
         index[root] = low[root] = len(index)
         stack.append(root)
         on_stack.add(root)
@@ -158,7 +161,7 @@ def _cycles() -> list[list[str]]:
                     index[child] = low[child] = len(index)
                     stack.append(child)
                     on_stack.add(child)
-                    work.append((child, iter(sorted(GRAPH[child]))))
+                    work.append((child, iter(sorted(graph[child]))))
                 elif child in on_stack:
                     low[node] = min(low[node], index[child])
                 continue
@@ -179,17 +182,16 @@ def _cycles() -> list[list[str]]:
 
 
 def test_no_import_cycle() -> None:
-    assert _cycles() == []
+    assert _cycles(GRAPH) == []
 
 
 @pytest.mark.parametrize("edges, expected", [
     ({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}, [["a", "b", "c"]]),
     ({"a": {"b"}, "b": set()}, []),
 ])
-def test_the_cycle_finder_finds_cycles(monkeypatch: pytest.MonkeyPatch, edges, expected) -> None:
+def test_the_cycle_finder_finds_cycles(edges, expected) -> None:
     """The check above can fail: on a graph with a cycle it reports exactly that cycle."""
-    monkeypatch.setattr(sys.modules[__name__], "GRAPH", edges)
-    assert _cycles() == expected
+    assert _cycles(edges) == expected
 
 
 def test_the_import_reader_sees_function_level_imports_and_skips_main_blocks(tmp_path: Path,
@@ -199,6 +201,78 @@ def test_the_import_reader_sees_function_level_imports_and_skips_main_blocks(tmp
                       'if __name__ == "__main__":\n    import geoprior.train\n')
     monkeypatch.setitem(MODULES, "geoprior.io.probe", source)
     assert _imports("geoprior.io.probe") == {"geoprior.cli"}
+
+
+# ------------------------------------------------------------------------------- the same counts by an outside tool
+def _grimp_graph(*packages: str):
+    """grimp's import graph of ``packages``, found on the import path. grimp reads the source (it runs nothing) and
+    counts every import statement: at module level, inside functions and classes (lazy imports), under
+    ``TYPE_CHECKING`` (kept here) and in an ``if __name__ == "__main__":`` block. No cache is written."""
+    import grimp  # the test extra
+
+    return grimp.build_graph(*packages, exclude_type_checking_imports=False, cache_dir=None)
+
+
+def _grimp_cycles(graph) -> list[tuple[str, str]]:
+    """Every import ``a -> b`` on a cycle, by grimp's own chain search (``b`` leads back to ``a``): the edges of
+    the strongly connected components of more than one module."""
+    return sorted((a, b) for a in graph.modules for b in graph.find_modules_directly_imported_by(a)
+                  if a != b and graph.chain_exists(importer=b, imported=a))
+
+
+def _grimp_upward(graph, layers: list[tuple[str, ...]]) -> list[str]:
+    """grimp's import chains against ``layers`` (top to bottom, the rooms of one layer independent)."""
+    import grimp
+
+    found = graph.find_illegal_dependencies_for_layers(layers=[grimp.Layer(*rooms, independent=True)
+                                                               for rooms in layers])
+    return sorted(f"{dependency.importer} -> {dependency.imported}" for dependency in found)
+
+
+@pytest.fixture(scope="module")
+def grimp_graph():
+    """grimp's graph of this tree's packages (it finds them by import: the installed ones must be this tree)."""
+    for package, base in PACKAGES.items():
+        where = [Path(p).resolve() for p in importlib.util.find_spec(package).submodule_search_locations]
+        assert where == [base], f"{package} is imported from {where}, not from this tree's {base}"
+    return _grimp_graph(*PACKAGES)
+
+
+def test_grimp_reads_the_modules_and_every_import_counted_here(grimp_graph) -> None:
+    """The outside tool sees the modules read here and every import this test counts, those inside functions too;
+    what it counts beyond them (a ``__main__`` block's imports) the next two tests hold to the same rules."""
+    assert set(grimp_graph.modules) == set(MODULES)
+    missed = [f"{module} -> {target}" for module, targets in GRAPH.items() for target in sorted(targets)
+              if not grimp_graph.direct_import_exists(importer=module, imported=target)]
+    assert not missed, "imports grimp does not see:\n" + "\n".join(missed)
+
+
+def test_grimp_counts_no_import_cycle(grimp_graph) -> None:
+    cycles = _grimp_cycles(grimp_graph)
+    assert not cycles, "imports on a cycle, by grimp:\n" + "\n".join(f"{a} -> {b}" for a, b in cycles)
+
+
+def test_grimp_counts_no_import_against_the_layers(grimp_graph) -> None:
+    assert [room for rooms in LAYERS for room in rooms if room not in grimp_graph.modules] == []  # else ignored
+    assert _grimp_upward(grimp_graph, LAYERS) == []
+
+
+def test_grimp_counts_cycles_and_upward_imports_in_functions_and_main_blocks(tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """The two checks above can fail: a probe package whose cycles and upward import are made only by an import
+    inside a function (low -> high) and one in a ``__main__`` block (script -> tool)."""
+    probe = tmp_path / "geoprior_cycle_probe"
+    probe.mkdir()
+    for name, source in {"__init__": "", "high": "from geoprior_cycle_probe import low\n",
+                         "low": "def f():\n    from geoprior_cycle_probe import high\n",
+                         "tool": "import geoprior_cycle_probe.script\n",
+                         "script": 'if __name__ == "__main__":\n    import geoprior_cycle_probe.tool\n'}.items():
+        (probe / f"{name}.py").write_text(f'"""Probe."""\n{source}')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    graph = _grimp_graph("geoprior_cycle_probe")
+    high, low, script, tool = (f"geoprior_cycle_probe.{name}" for name in ("high", "low", "script", "tool"))
+    assert _grimp_cycles(graph) == [(high, low), (low, high), (script, tool), (tool, script)]
+    assert _grimp_upward(graph, [(high,), (low,)]) == [f"{low} -> {high}"]
 
 
 #: The rooms a test file may be named after (``tests/test_<room>[_<subject>].py``): the package's rooms, the root
