@@ -178,6 +178,8 @@ def test_geounips_random_split_with_replayed_indices(micro, monkeypatch):
 
 
 @pytest.mark.parametrize("scalable", [False, True])
+# the Predictor's weights key reads each tensor's data pointer, as it must on a GPU; a fake tensor warns on it
+@pytest.mark.filterwarnings("ignore:Accessing the data pointer of FakeTensor:UserWarning")
 def test_predictor_on_cuda(micro, fake_cuda, scalable):
     rng = np.random.default_rng(0)
     stack = rng.uniform(0.1, 1.0, (3, 70, 70, 3)).astype(np.float32)
@@ -196,6 +198,9 @@ def test_predictor_on_cuda(micro, fake_cuda, scalable):
     assert len(fake_cuda.check.draws) == predictor._last_tiles  # one host permutation per tile
 
 
+# without the fake_cuda fixture's patches autocast on "cuda" disables itself with a warning: this test checks
+# devices, the precision modes are checked by test_geounips_encode_decode_forward
+@pytest.mark.filterwarnings("ignore:CUDA is not available or torch_xla is imported:UserWarning")
 def test_training_step_and_optimizer_on_cuda(micro, monkeypatch):
     """TrainingStep forward + loss with autograd on the fake device (pixel samples drawn first, on the host),
     then the optimiser and scheduler step. The backward itself needs a CUDA runtime (the autograd engine
