@@ -13,8 +13,9 @@ from torch import Tensor, nn
 
 from geoprior._moved import moved_names
 
-__all__ = ["CheckpointError", "read_state_dict", "state_dict_from", "strip_prefix", "check_state_dict", "load_strict",
-           "assign_state_dict", "parameters_on_meta", "safetensors_metadata", "save_safetensors"]
+__all__ = ["CheckpointError", "read_state_dict", "read_weights_file", "state_dict_of", "state_dict_from",
+           "strip_prefix", "check_state_dict", "load_strict", "assign_state_dict", "parameters_on_meta",
+           "safetensors_metadata", "save_safetensors"]
 
 
 _SHOW = 12
@@ -36,13 +37,10 @@ def _torch_load(path: Path, mmap: bool):
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
-def read_state_dict(path: str | Path, *, mmap: bool = True) -> dict[str, Tensor]:
-    """Flat key -> tensor mapping from ``.safetensors`` or a torch file (``weights_only=True``, CPU).
-
-    ``mmap=True`` (default): the tensors are views of the file mapped copy-on-write, so reading costs no
-    memory until a tensor's bytes are used, and tensors never used (e.g. VGGT's heads) are never read.
-    Keep the file in place while they are alive (replace it with a rename, never rewrite it in place).
-    """
+def read_weights_file(path: str | Path, *, mmap: bool = True) -> object:
+    """What a weights file holds, as stored: a ``.safetensors`` file's tensors, or a torch file's top-level object
+    (``weights_only=True``, CPU; a training checkpoint or a MoGe file is a dict around its tensors). ``mmap``: as
+    :func:`read_state_dict`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
@@ -50,22 +48,36 @@ def read_state_dict(path: str | Path, *, mmap: bool = True) -> dict[str, Tensor]
         if path.suffix == ".safetensors":
             from safetensors.torch import load, load_file
 
-            obj = load_file(str(path), device="cpu") if mmap else load(path.read_bytes())
-        else:
-            obj = _torch_load(path, mmap)
+            return load_file(str(path), device="cpu") if mmap else load(path.read_bytes())
+        return _torch_load(path, mmap)
     except pickle.UnpicklingError as e:
         raise CheckpointError(f"{path}: refused to unpickle (not a plain tensor file; it may run code): {e}") from e
     except Exception as e:  # truncated zip, wrong format, header errors ...
         raise CheckpointError(f"{path}: cannot be read as a checkpoint ({type(e).__name__}: {e})") from e
+
+
+def state_dict_of(obj: object, *, source: str = "state dict") -> dict[str, Tensor]:
+    """The flat key -> tensor mapping in a file's object (:func:`read_weights_file`), a lone ``{"state_dict": ...}``
+    or ``{"model": ...}`` wrapper removed; :class:`CheckpointError` naming ``source`` for anything else."""
     for wrapper in ("state_dict", "model"):
         if isinstance(obj, Mapping) and set(obj) == {wrapper} and isinstance(obj[wrapper], Mapping):
             obj = obj[wrapper]
     if not isinstance(obj, Mapping) or not obj:
-        raise CheckpointError(f"{path}: expected a non-empty mapping of tensors, got {type(obj).__name__}")
+        raise CheckpointError(f"{source}: expected a non-empty mapping of tensors, got {type(obj).__name__}")
     bad = [k for k, v in obj.items() if not isinstance(v, Tensor)]
     if bad:
-        raise CheckpointError(f"{path}: entries that are not tensors: {bad[:_SHOW]}")
+        raise CheckpointError(f"{source}: entries that are not tensors: {bad[:_SHOW]}")
     return dict(obj)
+
+
+def read_state_dict(path: str | Path, *, mmap: bool = True) -> dict[str, Tensor]:
+    """Flat key -> tensor mapping from ``.safetensors`` or a torch file (``weights_only=True``, CPU).
+
+    ``mmap=True`` (default): the tensors are views of the file mapped copy-on-write, so reading costs no
+    memory until a tensor's bytes are used, and tensors never used (e.g. VGGT's heads) are never read.
+    Keep the file in place while they are alive (replace it with a rename, never rewrite it in place).
+    """
+    return state_dict_of(read_weights_file(path, mmap=mmap), source=str(path))
 
 
 def state_dict_from(source: str | Path | Mapping[str, Tensor], *, filename: str | None = None,

@@ -1,21 +1,26 @@
 """Weights by name: a local file, a local folder, a known name or a Hugging Face Hub repo id -> a local file.
 
-``resolve_weights`` is the one place where a name becomes a path. Hub files go to the Hub cache
-(``HF_HUB_CACHE``, default ``~/.cache/huggingface/hub``) with a progress bar; with ``HF_HUB_OFFLINE=1`` or no
-network a cached copy is used, and a file that is not cached raises :class:`WeightsNotFoundError` saying what
-was looked for and how to pass a local path instead. Known weight files are data (:data:`KNOWN_WEIGHTS`).
+``locate_weights`` is the one place where a name becomes a path (and, for a published file, its
+:class:`KnownWeights` entry: the preset and key filter that tie it to an architecture); ``resolve_weights`` is its
+path alone. Hub files go to the Hub cache (``HF_HUB_CACHE``, default ``~/.cache/huggingface/hub``) with a
+progress bar; with ``HF_HUB_OFFLINE=1`` or no network a cached copy is used, and a file that is not cached raises
+:class:`WeightsNotFoundError` saying what was looked for and how to pass a local path instead. Known weight files
+are data (:data:`KNOWN_WEIGHTS`).
 """
 from __future__ import annotations
 
 import difflib
 import hashlib
+import importlib
 import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 __all__ = ["KnownWeights", "KNOWN_WEIGHTS", "WeightsNotFoundError", "ChecksumMismatchError", "resolve_weights",
-           "known_weights", "parse_hub_spec", "sha256_of", "cached_path", "hub_cache_dir"]
+           "locate_weights", "known_weights", "parse_hub_spec", "sha256_of", "cached_path", "hub_cache_dir"]
 
 #: File suffixes taken for weight files when a folder or a repo is named without a file.
 WEIGHT_SUFFIXES = (".safetensors", ".pt", ".pth", ".pytmodel", ".ckpt", ".bin")
@@ -32,10 +37,14 @@ class ChecksumMismatchError(ValueError):
 
 @dataclass(frozen=True)
 class KnownWeights:
-    """One published weight file: where it is, what it is, what it costs and under which terms.
+    """One published weight file: where it is, what it is, what it costs and under which terms, and what ties it to
+    an architecture (timm's tag and filter).
 
     ``repo_id`` None: not on the Hub (``url`` says where the authors publish it). ``sha256`` None: digest
-    not recorded. ``licence_source`` says where the licence was read, or that it is unverified.
+    not recorded. ``licence_source`` says where the licence was read, or that it is unverified. ``preset``: the
+    GeoUniPS preset the file is, which ``GeoUniPS.from_pretrained`` builds without matching shapes (None: the
+    weights of another network or of a part, loaded by ``loader``). ``key_filter``: ``"module:function"`` turning
+    the file's state dict into the keys of the module it loads into (:meth:`load_key_filter`).
     """
 
     name: str
@@ -48,6 +57,16 @@ class KnownWeights:
     licence_source: str
     sha256: str | None = None
     url: str | None = None
+    preset: str | None = None
+    key_filter: str | None = None
+
+    def load_key_filter(self) -> Callable[[Any], dict[str, Any]]:
+        """The function ``key_filter`` names, imported now: it lives with the module owning the keys, in a layer
+        above this one, so only a loader calls this."""
+        if self.key_filter is None:
+            raise ValueError(f"known weights {self.name!r} name no key filter")
+        module, _, function = self.key_filter.partition(":")
+        return getattr(importlib.import_module(module), function)
 
 
 KNOWN_WEIGHTS: tuple[KnownWeights, ...] = (
@@ -58,34 +77,39 @@ KNOWN_WEIGHTS: tuple[KnownWeights, ...] = (
         licence="MIT with a non-commercial clause",
         licence_source="github.com/marcotam2002/geounips LICENSE (its README says plain MIT); the Hub file name "
                        "is the one the README asks for (checkpoint/ckpt.pytmodel), not checked on the Hub",
-        url="https://huggingface.co/marcotam2002/geounips (also the authors' Google Drive link in their README)"),
+        url="https://huggingface.co/marcotam2002/geounips (also the authors' Google Drive link in their README)",
+        preset="paper", key_filter="geoprior.models.sidecar:filter_geounips_official"),
     KnownWeights(
         name="vggt-1b", repo_id="facebook/VGGT-1B", filename="model.pt",
         description="Meta's VGGT-1B; GeometryBranch.from_vggt reads its aggregator only (heads unread)",
         loader="GeometryBranch.from_vggt", size="~5 GB (aggregator + camera/depth/point/track heads)",
         licence="non-commercial (CC BY-NC 4.0); the separate gated facebook/VGGT-1B-Commercial checkpoint "
                 "is licensed for commercial use",
-        licence_source="github.com/facebookresearch/vggt README (2025-07-29 update) and LICENSE.txt"),
+        licence_source="github.com/facebookresearch/vggt README (2025-07-29 update) and LICENSE.txt",
+        key_filter="geoprior.branches.aggregator:filter_vggt_1b"),
     KnownWeights(
         name="lino-unips", repo_id="houyuanchen/lino", filename="lino.pth",
         description="LINO-UniPS (Light of Normals) checkpoint for geoprior_adapters.lino_unips",
         loader="geoprior_adapters.lino_unips.load_lino_unips", size="not recorded",
         licence="MIT", licence_source="github.com/houyuanchen111/LINO_UniPS LICENSE (file name from its "
-                                      "cache_weight.py / eval.py: weights/lino/lino.pth)"),
+                                      "cache_weight.py / eval.py: weights/lino/lino.pth)",
+        key_filter="geoprior_adapters.lino_unips:filter_lino_unips"),
     KnownWeights(
         name="sdm-unips", repo_id=None, filename="normal/nml.pytmodel",
         description="SDM-UniPS (CVPR 2023) normal network for geoprior_adapters.sdm_unips",
         loader="geoprior_adapters.sdm_unips.load_sdm_unips", size="not recorded",
         licence="MIT with a non-commercial clause",
         licence_source="github.com/satoshi-ikehata/SDM-UniPS-CVPR2023 LICENSE",
-        url="the checkpoint.zip Dropbox link in github.com/satoshi-ikehata/SDM-UniPS-CVPR2023 README"),
+        url="the checkpoint.zip Dropbox link in github.com/satoshi-ikehata/SDM-UniPS-CVPR2023 README",
+        key_filter="geoprior.baselines.sdm_unips:filter_sdm_unips"),
     KnownWeights(
         name="uni-msps", repo_id=None, filename="weights (Universal version)",
         description="Uni MS-PS (multi-scale transformer) for geoprior_adapters.uni_msps",
         loader="geoprior_adapters.uni_msps.load_uni_msps", size="not recorded",
         licence="CeCILL-2.1 (unverified)",
         licence_source="unverified: no licence file in the repository text we could read",
-        url="the Google Drive links in github.com/Clement-Hardy/Uni-MS-PS README"),
+        url="the Google Drive links in github.com/Clement-Hardy/Uni-MS-PS README",
+        key_filter="geoprior_adapters.uni_msps:filter_uni_msps"),
 )
 
 
@@ -256,12 +280,19 @@ def resolve_weights(name_or_path: str | os.PathLike, *, filename: str | None = N
     :class:`ChecksumMismatchError`. Anything that cannot be found raises :class:`WeightsNotFoundError`
     (a ``FileNotFoundError``) naming what was looked for.
     """
+    return locate_weights(name_or_path, filename=filename, revision=revision, sha256=sha256)[0]
+
+
+def locate_weights(name_or_path: str | os.PathLike, *, filename: str | None = None, revision: str | None = None,
+                   sha256: str | None = None) -> tuple[Path, KnownWeights | None]:
+    """(:func:`resolve_weights`'s path, the :data:`KNOWN_WEIGHTS` entry of that file): the entry when the name is
+    a known name or repo id and the file is the entry's own, None for a local path or another Hub file."""
     text = os.fspath(name_or_path)
     path = Path(text).expanduser()
     if path.is_file():
-        return _verify(path, sha256, "local file")
+        return _verify(path, sha256, "local file"), None
     if path.is_dir():
-        return _verify(_pick_in_folder(path, filename), sha256, "local folder")
+        return _verify(_pick_in_folder(path, filename), sha256, "local folder"), None
     entry = known_weights(text)
     if entry is not None and entry.repo_id is None:
         raise WeightsNotFoundError(f"{entry.name!r} is not on the Hugging Face Hub: download {entry.filename} from "
@@ -281,7 +312,9 @@ def resolve_weights(name_or_path: str | os.PathLike, *, filename: str | None = N
     known = entry or known_weights(repo_id)
     if filename is None and known is not None:
         filename = known.filename
-    if sha256 is None and known is not None and filename == known.filename:
+    if known is not None and filename != known.filename:
+        known = None  # another file of a known repo: not the entry's weights
+    if sha256 is None and known is not None:
         sha256 = known.sha256
     path = _download(repo_id, filename, revision)
-    return _verify(path, sha256, f"{repo_id}/{filename}")
+    return _verify(path, sha256, f"{repo_id}/{filename}"), known

@@ -4,12 +4,13 @@ from __future__ import annotations
 import hashlib
 import json
 import socket
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import torch
 
-from geoprior import GeometryBranch, GeoUniPS
+from geoprior import CheckpointError, GeometryBranch, GeoUniPS
 from geoprior.cli import main
 from geoprior.hub import (
     ChecksumMismatchError,
@@ -162,6 +163,54 @@ def test_weights_command_lists_names_licences_and_cache_state(cache, tmp_path, c
     assert rows["lino-unips"]["cached"] == f"yes: {snapshot / 'lino.pth'}" and rows["vggt-1b"]["cached"] == "no"
     assert rows["lino-unips"]["licence"] == "MIT" and "unverified" in rows["uni-msps"]["licence"]
     assert "non-commercial" in rows["vggt-1b"]["licence"] and "Commercial" in rows["vggt-1b"]["licence"]
+    assert rows["geounips"]["preset"] == "paper" and rows["vggt-1b"]["key_filter"].endswith(":filter_vggt_1b")
     assert main(["weights"]) == 0
     table = capsys.readouterr().out
     assert "| vggt-1b | facebook/VGGT-1B model.pt |" in table and "SHA-256 not recorded" in table
+
+
+def test_a_known_name_loads_with_its_entry_preset_and_filter_not_by_matching_shapes(cache, tmp_path, monkeypatch):
+    """Issue 35: a published file's entry ties it to an architecture (timm's tag + filter): from_pretrained builds the
+    entry's preset and reads the file through the entry's key filter; no preset is matched against the file."""
+    from geoprior import hub
+    from geoprior.models import geounips, sidecar
+
+    torch.manual_seed(0)
+    model = GeoUniPS.from_preset("micro").eval()
+    official = _bytes_of({"module." + k: v for k, v in model.state_dict().items()}, tmp_path, "ckpt.pytmodel")
+    lay_out_cache(cache, "marcotam2002/geounips", {"ckpt.pytmodel": official, "other.pt": official})
+    entries = tuple(replace(e, preset="micro") if e.name == "geounips" else e for e in hub.KNOWN_WEIGHTS)
+    monkeypatch.setattr(hub, "KNOWN_WEIGHTS", entries)  # the paper preset's file, at micro size
+    filtered = []
+    official_filter = sidecar.filter_geounips_official
+    monkeypatch.setattr(sidecar, "filter_geounips_official", lambda sd: filtered.append(len(sd)) or official_filter(sd))
+
+    def no_matching(*args, **kwargs):
+        raise AssertionError("a known file's preset was matched against the presets")
+
+    for matcher in ("infer_preset", "match_presets"):
+        monkeypatch.setattr(geounips, matcher, no_matching)
+    loaded = GeoUniPS.from_pretrained("geounips")
+    assert loaded.preset == "micro" and filtered == [len(model.state_dict())]
+    state, expected = loaded.state_dict(), model.state_dict()
+    assert all(torch.equal(state[k], expected[k]) for k in expected)
+    path, entry = hub.locate_weights("marcotam2002/geounips")
+    assert entry is not None and entry.name == "geounips" and path.name == "ckpt.pytmodel"
+    assert hub.locate_weights("marcotam2002/geounips", filename="other.pt")[1] is None  # not the entry's file
+    assert hub.locate_weights(path)[1] is None  # a local path: what it is comes from the file
+    with pytest.raises(AssertionError, match="matched against the presets"):
+        GeoUniPS.from_pretrained("marcotam2002/geounips", filename="other.pt")  # no entry: its preset is inferred
+
+
+def test_every_known_entry_names_a_preset_and_a_key_filter_that_exist(cache, tmp_path):
+    from geoprior.hub import KNOWN_WEIGHTS
+    from geoprior.models import list_presets
+
+    for entry in KNOWN_WEIGHTS:
+        assert entry.preset is None or entry.preset in list_presets(), entry.name
+        assert entry.load_key_filter().__name__.startswith("filter_"), entry.name
+    assert {e.name: e.preset for e in KNOWN_WEIGHTS}["geounips"] == "paper"
+    torch.manual_seed(0)
+    lay_out_cache(cache, "facebook/VGGT-1B", {"model.pt": _vggt_file(GeometryBranch.from_preset("micro"), tmp_path)})
+    with pytest.raises(CheckpointError, match="'vggt-1b' are not a GeoUniPS model.*GeometryBranch.from_vggt"):
+        GeoUniPS.from_pretrained("vggt-1b")

@@ -1,15 +1,13 @@
 """MoGe's DINOv2 encoder (MoGe-1 / MoGe-2) as a frozen geometry backbone that sees one image at a time."""
 from __future__ import annotations
 
-import pickle
 from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 
-import torch
 from torch import Tensor
 
-from ..checkpoint import CheckpointError, read_state_dict
+from ..checkpoint import CheckpointError, read_weights_file
 from ..config import MoGeConfig
 from .dinov2 import DinoV2
 from .vit import DinoV2Backbone, spread_taps
@@ -81,22 +79,7 @@ _MOGE_BACKBONE = {1: "backbone.", 2: "encoder.backbone."}
 def read_moge_file(path: str | Path) -> tuple[dict | None, dict[str, Tensor]]:
     """(``model_config`` or None, state dict) of a MoGe ``model.pt`` (``{'model_config', 'model'}``, read with
     ``weights_only=True`` and memory-mapped, so tensors nobody keeps are never read) or of a bare re-save."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    if path.suffix == ".safetensors":
-        return None, read_state_dict(path)
-    try:
-        try:
-            obj = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        except RuntimeError as e:  # legacy (non-zip) files cannot be memory-mapped
-            if "mmap" not in str(e):
-                raise
-            obj = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise CheckpointError(f"{path}: refused to unpickle (not a plain tensor file; it may run code): {e}") from e
-    except Exception as e:
-        raise CheckpointError(f"{path}: cannot be read as a checkpoint ({type(e).__name__}: {e})") from e
+    obj = read_weights_file(path)
     config = None
     if isinstance(obj, Mapping) and isinstance(obj.get("model"), Mapping):
         config = obj.get("model_config")

@@ -67,7 +67,7 @@ def _cmd_weights(args: argparse.Namespace) -> int:
             cached = f"yes: {found}" if found else "no"
         rows.append({"name": w.name, "source": where, "what": w.description, "loader": w.loader, "size": w.size,
                      "licence": w.licence, "licence_source": w.licence_source, "sha256": w.sha256,
-                     "url": w.url, "cached": cached})
+                     "url": w.url, "preset": w.preset, "key_filter": w.key_filter, "cached": cached})
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0

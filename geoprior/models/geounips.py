@@ -4,6 +4,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -99,6 +100,9 @@ class GeoUniPS(nn.Module):
         self.preset: str | None = None
         #: Settings :class:`~geoprior.Predictor` defaults to (a checkpoint's sidecar may change them).
         self.inference_defaults = InferenceDefaults()
+        #: What the weights file said about itself when :meth:`from_pretrained` loaded it (its header's settings
+        #: over its sidecar's: ``preset``, ``inference``, notes); {} for fresh weights.
+        self.pretrained_settings: dict[str, Any] = {}
         self.register_state_dict_post_hook(_state_dict_hook)
         self.register_load_state_dict_pre_hook(_load_hook)
         self.precision = "fp32"
@@ -137,30 +141,39 @@ class GeoUniPS(nn.Module):
     def from_pretrained(cls, name_or_path: str | Path, config: str | GeoUniPSConfig = "auto", *,
                         filename: str | None = None, revision: str | None = None, sha256: str | None = None,
                         device=None, dtype=None) -> "GeoUniPS":
-        """Official ``ckpt.pytmodel`` (keys may carry ``module.``) or our ``.safetensors``, loaded strictly.
+        """Official ``ckpt.pytmodel`` (keys may carry ``module.``) or our ``.safetensors``, loaded strictly: the one
+        road for GeoUniPS weights (``geoprior predict``, ``ablation`` and ``train --init`` load through it).
 
         ``name_or_path``: a file, a folder, a known name (``"geounips"``) or a Hub repo id
-        (``"marcotam2002/geounips"``, ``org/name@rev/file``), see :func:`geoprior.hub.resolve_weights`.
-        ``config="auto"`` infers the preset from the checkpoint's keys and shapes (:func:`infer_preset`; the
-        sidecar's ``"preset"`` breaks ties), as ``geoprior predict`` does. The sidecar ``<stem>.json`` also sets
+        (``"marcotam2002/geounips"``, ``org/name@rev/file``), see :func:`geoprior.hub.locate_weights`.
+        ``config="auto"``: a known file's preset and key filter come from its :data:`~geoprior.hub.KNOWN_WEIGHTS`
+        entry; another file's preset is the one it names if that fits, else inferred from its keys and shapes
+        (:func:`infer_preset`). What the file says about itself (:func:`~geoprior.models.sidecar.read_sidecar`: its
+        safetensors header over its sidecar ``<stem>.json``) is kept as :attr:`pretrained_settings` and sets
         :attr:`inference_defaults` (e.g. the demo model's 64 / 64), which :class:`~geoprior.Predictor` uses.
         One copy of the weights: the model is built with its parameters on the meta device and takes the
         file's (memory-mapped) tensors, each converted alone when ``dtype`` / ``device`` differ.
         """
         from ..checkpoint import parameters_on_meta
-        from ..hub import resolve_weights
+        from ..hub import locate_weights
 
-        path = resolve_weights(name_or_path, filename=filename, revision=revision, sha256=sha256)
-        sd = read_geounips_state_dict(path)
-        sidecar = read_sidecar(path)
-        if isinstance(config, str):  # "auto" infers; a name is checked first, for an error naming the preset
-            config = infer_preset(sd, preset=None if config == "auto" else config, prefer=sidecar.get("preset"),
+        path, known = locate_weights(name_or_path, filename=filename, revision=revision, sha256=sha256)
+        if known is not None and known.preset is None:
+            raise CheckpointError(f"{path}: known weights {known.name!r} are not a GeoUniPS model "
+                                  f"({known.description}); load them with {known.loader}")
+        sd = read_geounips_state_dict(path, key_filter=known.load_key_filter() if known else None)
+        settings = read_sidecar(path)
+        if known is not None and config == "auto":
+            config = known.preset  # the published file's architecture, not a match against every preset
+        elif isinstance(config, str):  # "auto" infers; a name is checked first, for an error naming the preset
+            config = infer_preset(sd, preset=None if config == "auto" else config, prefer=settings.get("preset"),
                                   source=str(path))
         with parameters_on_meta():
             model = cls(get_config(config))
         load_strict(model, sd, source=str(path), dtype=dtype, device=device)
         model.preset = config if isinstance(config, str) else None
-        model.inference_defaults = InferenceDefaults.from_sidecar(sidecar)
+        model.pretrained_settings = settings
+        model.inference_defaults = InferenceDefaults.from_sidecar(settings)
         return model.to(device=device, dtype=dtype).eval()
 
     # ----------------------------------------------------------------- inference
@@ -330,16 +343,17 @@ def infer_preset(state_dict: Mapping[str, Tensor], *, preset: str | None = None,
                  source: str = "state dict") -> str:
     """The preset a state dict (official names) belongs to, from its keys and shapes.
 
-    ``preset``: check only that one. Several presets can share one architecture ("paper" and "dual"); then
-    ``prefer`` (e.g. the sidecar's "preset") wins if it matches, else "paper", else the first by name.
-    Raises :class:`CheckpointError` naming the closest preset and what differs.
+    ``preset``: check only that one. ``prefer`` (e.g. the preset a file names) is checked first, alone: when it
+    matches, it is the answer and no other preset is built. Several presets can share one architecture ("paper" and
+    "dual"); then "paper" wins, else the first by name. Raises :class:`CheckpointError` naming the closest preset
+    and what differs.
     """
+    if preset is None and prefer is not None and prefer in list_presets() and _may_match(prefer, state_dict) \
+            and match_presets(state_dict, [prefer])[0]:
+        return prefer
     matches, problems = match_presets(state_dict, [preset] if preset else None)
     if matches:
-        for choice in (prefer, "paper"):
-            if choice in matches:
-                return choice
-        return matches[0]
+        return "paper" if "paper" in matches else matches[0]
     name = preset or closest_preset(problems)
     what = f"preset {preset!r}" if preset else f"any preset (closest: {name})"
     raise CheckpointError(f"{source}: does not match {what}:\n  " + problem_summary(name, problems[name]))

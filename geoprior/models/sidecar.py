@@ -1,17 +1,20 @@
-"""What a checkpoint says about itself: its preset (inferred from keys and shapes) and its sidecar settings.
+"""What a checkpoint says about itself: what kind of weights it holds, its preset (inferred from keys and shapes)
+and its settings (in its safetensors header or a sidecar).
 
 The library and the CLI share these, so ``GeoUniPS.from_pretrained(path)`` + ``Predictor(model)`` behave as
 ``geoprior predict --checkpoint path`` does. The sidecar is ``<checkpoint stem>.json`` next to the weights, e.g.
 ``{"preset": "micro", "inference": {"max_res": 64, "tile_size": 64}}`` (the shipped demo model was trained at 64²).
 It is checked on load (:func:`check_sidecar`): a wrong type, range or inference key is an error naming the file and
-the key, never a default or a truthy string taken for ``true``.
+the key, never a default or a truthy string taken for ``true``. The kind of a weights file (a whole GeoUniPS, VGGT-1B,
+MoGe, a training checkpoint) is recognised in one place, :func:`identify_weights`, each kind with its key filter.
 """
 from __future__ import annotations
 
 import json
 import logging
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,12 +22,13 @@ import torch
 from torch import Tensor
 
 from ..branches.aggregator import filter_vggt_1b
-from ..checkpoint import CheckpointError, read_state_dict, safetensors_metadata, strip_prefix
+from ..branches.moge import filter_moge_backbone, moge_file_version
+from ..checkpoint import CheckpointError, read_weights_file, safetensors_metadata, state_dict_of, strip_prefix
 from ..config import InferenceDefaults
 
-__all__ = ["INFERENCE_KEYS", "SETTINGS_KEY", "InferenceDefaults", "Problems", "check_sidecar", "closest_preset",
-           "filter_geounips_official", "problem_summary", "read_geounips_state_dict", "read_sidecar",
-           "settings_metadata"]
+__all__ = ["CHECKPOINT_FORMAT", "INFERENCE_KEYS", "SETTINGS_KEY", "WEIGHTS_KINDS", "InferenceDefaults", "Problems",
+           "WeightsKind", "check_sidecar", "closest_preset", "filter_geounips_official", "identify_weights",
+           "problem_summary", "read_geounips_state_dict", "read_sidecar", "settings_metadata"]
 
 Problems = dict[str, tuple[list[str], list[str], list[str]]]
 
@@ -122,23 +126,6 @@ def closest_preset(problems: Problems) -> str:
     return min(problems, key=lambda n: sum(len(p) for p in problems[n]))
 
 
-
-
-def read_geounips_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
-    """A GeoUniPS state dict (official names, ``module.`` removed) from an official ``ckpt.pytmodel`` or our
-    ``.safetensors``; a VGGT-1B checkpoint is named as such (it holds only the geometry prior)."""
-    sd = read_state_dict(path)
-    try:
-        return filter_geounips_official(sd)
-    except CheckpointError as err:
-        try:
-            filter_vggt_1b(sd)
-        except CheckpointError:
-            raise CheckpointError(f"{path}: {err}") from None
-        raise CheckpointError(f"{path}: this is a VGGT-1B checkpoint (geometry prior only), not a GeoUniPS "
-                              "checkpoint; load it with GeometryBranch.from_vggt") from None
-
-
 def filter_geounips_official(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor]:
     """Official ``ckpt.pytmodel`` (DataParallel keys) -> GeoUniPS keys. Raises on another model's file."""
     sd = strip_prefix(state_dict)
@@ -146,3 +133,80 @@ def filter_geounips_official(state_dict: Mapping[str, Tensor]) -> dict[str, Tens
         raise CheckpointError("not a GeoUniPS checkpoint: no 'glc_upsample.*' / 'regressor.*' decoder keys")
     return sd
 
+
+# ----------------------------------------------------------------------------------- what kind of weights
+#: The ``"format"`` of a geoprior training checkpoint (``checkpoints/*.pt``: model, optimiser, step).
+CHECKPOINT_FORMAT = "geoprior-train/1"
+
+
+@dataclass(frozen=True)
+class WeightsKind:
+    """A kind of weights file. ``what`` it is and ``use`` (how to load it) are for messages; ``recognise`` tests the
+    file's object (:func:`~geoprior.checkpoint.read_weights_file`) for the kind's sentinel keys; ``key_filter``
+    turns that object into the tensors of the module they load into."""
+
+    name: str
+    what: str
+    use: str
+    recognise: Callable[[Any], bool]
+    key_filter: Callable[[Any], dict[str, Tensor]]
+
+
+def _tensor_keys(obj: object) -> set[str]:
+    """The keys of a plain tensor file's object, ``module.`` removed; empty for a dict holding more than tensors."""
+    try:
+        return {k.removeprefix("module.") for k in state_dict_of(obj)}
+    except CheckpointError:
+        return set()
+
+
+def _holds(obj: object, key: str, value: object = None) -> bool:
+    """``obj`` is a dict whose ``"model"`` is a dict and whose ``key`` is there (and equals ``value``, if given)."""
+    return (isinstance(obj, Mapping) and isinstance(obj.get("model"), Mapping) and key in obj
+            and (value is None or obj[key] == value))
+
+
+def _moge_backbone(obj: Any) -> dict[str, Tensor]:
+    return filter_moge_backbone(obj["model"], moge_file_version(obj["model"]))
+
+
+#: Every kind of weights file geoprior recognises, in the order they are tried (a GeoUniPS file also holds VGGT's
+#: sentinel: it comes first); the last, "other", takes any file (its tensors as they are).
+WEIGHTS_KINDS: tuple[WeightsKind, ...] = (
+    WeightsKind("training", "a geoprior training checkpoint (model, optimiser, step)",
+                "initialise from it with geoprior train --init, or load its run's model.safetensors",
+                lambda obj: _holds(obj, "format", CHECKPOINT_FORMAT), lambda obj: dict(obj["model"])),
+    WeightsKind("moge", "a MoGe model.pt (a DINOv2 geometry backbone)",
+                "initialise a *_moge preset's geometry backbone from it with geoprior train --init",
+                lambda obj: _holds(obj, "model_config"), _moge_backbone),
+    WeightsKind("geounips", "a GeoUniPS checkpoint", "load it with GeoUniPS.from_pretrained",
+                lambda obj: any(k.startswith(("glc_upsample.", "regressor.")) for k in _tensor_keys(obj)),
+                lambda obj: filter_geounips_official(state_dict_of(obj))),
+    WeightsKind("vggt-1b", "a VGGT-1B checkpoint (geometry prior only)", "load it with GeometryBranch.from_vggt",
+                lambda obj: "aggregator.camera_token" in _tensor_keys(obj),
+                lambda obj: filter_vggt_1b(state_dict_of(obj))),
+    WeightsKind("other", "weights of another network", "load them with that network's loader",
+                lambda obj: True, lambda obj: state_dict_of(obj)),
+)
+
+
+def identify_weights(obj: object) -> WeightsKind:
+    """The kind of a weights file's object (:func:`~geoprior.checkpoint.read_weights_file`): the first of
+    :data:`WEIGHTS_KINDS` that recognises it ("other" when none of geoprior's own does)."""
+    return next(kind for kind in WEIGHTS_KINDS if kind.recognise(obj))
+
+
+def read_geounips_state_dict(path: str | Path, *, key_filter: Callable[[Mapping[str, Tensor]], dict[str, Tensor]]
+                             | None = None) -> dict[str, torch.Tensor]:
+    """A GeoUniPS state dict (official names, ``module.`` removed) from an official ``ckpt.pytmodel`` or our
+    ``.safetensors``, through ``key_filter`` (default :func:`filter_geounips_official`). Another kind of weights
+    (:func:`identify_weights`: VGGT-1B, MoGe, a training checkpoint) is named as such, with how to load it."""
+    obj = read_weights_file(path)
+    kind = identify_weights(obj)
+    if kind.name not in ("geounips", "other"):  # "other": the filter says what is missing
+        raise CheckpointError(f"{path}: this is {kind.what}, not a GeoUniPS checkpoint; {kind.use}")
+    sd = state_dict_of(obj, source=str(path))
+    try:
+        return (key_filter or filter_geounips_official)(sd)
+    except CheckpointError as err:
+        raise CheckpointError(f"{path}: {err}") from None

@@ -7,17 +7,14 @@ import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import torch
 from torch import Tensor, nn
 
 from geoprior.branches import MoGeBackbone, TimmBackbone
-from geoprior.branches.aggregator import filter_vggt_1b
-from geoprior.branches.moge import filter_moge_backbone, moge_file_version
-from geoprior.checkpoint import CheckpointError, load_strict, read_state_dict
+from geoprior.checkpoint import CheckpointError, load_strict, read_weights_file, state_dict_of
 from geoprior.models import GeoUniPS, get_config
-from geoprior.models.sidecar import filter_geounips_official
+from geoprior.models.sidecar import identify_weights
 
-from .settings import CHECKPOINT_FORMAT, TrainConfig
+from .settings import TrainConfig
 
 __all__ = ["GEOMETRY_TASK_PREFIX", "apply_freeze", "build_model", "load_init", "load_model_state", "model_state"]
 
@@ -66,11 +63,13 @@ def load_model_state(model: nn.Module, state: Mapping[str, Tensor], *, source: s
 def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> None:
     """Initialise ``model`` from a weight file, strictly.
 
-    Official ``ckpt.pytmodel`` or our ``.safetensors`` (whole model), a VGGT-1B ``model.pt`` (geometry backbone
-    only), or a training checkpoint of ours that holds every tensor (``save_frozen``). A preset whose geometry
-    backbone is a timm ViT also takes a DINOv2, VGGT-1B or timm file for that backbone
-    (:meth:`~geoprior.branches.TimmBackbone.load_weights`). ``projector``: the file is
-    a geometry-task ``backbone.safetensors``; also load its pretrained projector into ``model.geometry.projector``.
+    Official ``ckpt.pytmodel`` or our ``.safetensors`` (whole model, read by ``GeoUniPS.from_pretrained``), a
+    VGGT-1B ``model.pt`` (geometry backbone only), a MoGe ``model.pt`` (a MoGe geometry backbone), or a training
+    checkpoint of ours that holds every tensor (``save_frozen``); the file's kind is
+    :func:`~geoprior.models.sidecar.identify_weights`'s. A preset whose geometry backbone is a timm ViT also takes
+    a DINOv2, VGGT-1B or timm file for that backbone (:meth:`~geoprior.branches.TimmBackbone.load_weights`).
+    ``projector``: the file is a geometry-task ``backbone.safetensors``; also load its pretrained projector into
+    ``model.geometry.projector``.
     """
     path = Path(path)
     if not path.is_file():
@@ -78,35 +77,31 @@ def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> 
     if projector and path.suffix in (".pt", ".pth"):
         raise CheckpointError(f"{path}: init_projector needs a geometry-task backbone.safetensors "
                               "(geoprior train --task geometry), not a .pt file")
-    if path.suffix in (".pt", ".pth"):
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-        if isinstance(obj, Mapping) and "model_config" in obj and isinstance(obj.get("model"), Mapping):
-            _init_from_moge(model, obj["model"], path)
-            return
-        if isinstance(obj, Mapping) and obj.get("format") == CHECKPOINT_FORMAT:
-            load_strict(model, obj["model"], source=f"{path} (a checkpoint without frozen weights cannot "
-                                                    "initialise a model: use the run's model.safetensors)")
-            _logger.info("initialised from training checkpoint %s (step %d)", path, obj["step"])
-            return
-    state = read_state_dict(path)
-    if isinstance(getattr(model.geometry, "backbone", None), TimmBackbone) and not projector \
-            and not any(k.startswith(("glc_upsample.", "module.glc_upsample.")) for k in state):
-        model.geometry.backbone.load_weights(state, source=str(path))
+    obj = read_weights_file(path)
+    kind = identify_weights(obj)
+    if kind.name == "moge":
+        _init_from_moge(model, kind.key_filter(obj), path)
+    elif kind.name == "training":
+        load_strict(model, kind.key_filter(obj), source=f"{path} (a checkpoint without frozen weights cannot "
+                                                        "initialise a model: use the run's model.safetensors)")
+        _logger.info("initialised from training checkpoint %s (step %d)", path, obj["step"])  # type: ignore[index]
+    elif isinstance(getattr(model.geometry, "backbone", None), TimmBackbone) and not projector \
+            and kind.name != "geounips":
+        model.geometry.backbone.load_weights(state_dict_of(obj, source=str(path)), source=str(path))
         _logger.info("timm geometry backbone initialised from %s", path)
-        return
-    if "aggregator.camera_token" in state and not any(k.startswith("glc_upsample.") for k in state):
+    elif kind.name == "vggt-1b":
         if model.geometry is None:
             raise CheckpointError(f"{path}: VGGT weights, but preset has no geometry branch")
-        load_strict(model.geometry.backbone, filter_vggt_1b(state), source=str(path))
+        load_strict(model.geometry.backbone, kind.key_filter(obj), source=str(path))
         _logger.info("geometry backbone initialised from VGGT weights %s", path)
         if projector:
-            _init_projector(model, state, path)
-        return
-    if projector:
+            _init_projector(model, state_dict_of(obj), path)
+    elif projector:
         raise CheckpointError(f"{path}: init_projector needs a geometry-task backbone.safetensors "
                               "(geoprior train --task geometry), not a whole model")
-    load_strict(model, filter_geounips_official(state), source=str(path))
-    _logger.info("initialised from %s", path)
+    else:  # a whole GeoUniPS, on the road every GeoUniPS file takes (another kind is named by it)
+        load_strict(model, GeoUniPS.from_pretrained(path, model.config).state_dict(), source=str(path))
+        _logger.info("initialised from %s", path)
 
 
 def _init_projector(model: GeoUniPS, state: Mapping[str, Tensor], path: Path) -> None:
@@ -120,15 +115,14 @@ def _init_projector(model: GeoUniPS, state: Mapping[str, Tensor], path: Path) ->
     _logger.info("geometry projector initialised from %s", path)
 
 
-def _init_from_moge(model: GeoUniPS, state: Mapping[str, Tensor], path: Path) -> None:
-    """A MoGe ``model.pt``: its DINOv2 tensors into a MoGe geometry backbone (strict), nothing else."""
+def _init_from_moge(model: GeoUniPS, backbone_state: Mapping[str, Tensor], path: Path) -> None:
+    """A MoGe ``model.pt``'s DINOv2 tensors into a MoGe geometry backbone (strict), nothing else."""
     backbone = model.geometry.backbone if model.geometry is not None else None
     if not isinstance(backbone, MoGeBackbone):
         raise CheckpointError(f"{path}: MoGe weights, but the preset's geometry branch is not a MoGe backbone "
                               "(use a *_moge preset)")
-    version = moge_file_version(state, source=str(path))
-    load_strict(backbone.backbone, filter_moge_backbone(state, version), source=str(path))
-    _logger.info("geometry backbone initialised from MoGe-%d weights %s", version, path)
+    load_strict(backbone.backbone, backbone_state, source=str(path))
+    _logger.info("geometry backbone initialised from MoGe weights %s", path)
 
 
 def apply_freeze(model: GeoUniPS, names: Sequence[str]) -> list[nn.Module]:

@@ -16,13 +16,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 from geoprior.models import GeoUniPS
+from geoprior.models.sidecar import CHECKPOINT_FORMAT
 from geoprior.precision import PRECISIONS
 
 __all__ = ["CHECKPOINT_FORMAT", "TrainConfig", "TrainResult", "check_resume_config"]
 
 _logger = logging.getLogger(__name__)
-
-CHECKPOINT_FORMAT = "geoprior-train/1"
 
 
 @dataclass

@@ -26,12 +26,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from geoprior.checkpoint import read_state_dict
+from geoprior.checkpoint import CheckpointError, read_state_dict
 from geoprior.eval.metrics import gt_valid_mask
 from geoprior.eval.runner import evaluate_object, find_objects, k_label
 from geoprior.io.objects import PSObject, read_object
 from geoprior.models import GeoUniPS
-from geoprior.models.sidecar import read_sidecar
 from geoprior.predict import Predictor
 
 from .model_setup import load_init, load_model_state
@@ -48,7 +47,8 @@ WOODHAM = "woodham"
 
 def load_run(run_dir: str | Path) -> tuple[nn.Module, TrainConfig, str]:
     """(model in eval mode, its TrainConfig, a note on where the weights came from) of a training run folder, or
-    of a shipped ``.safetensors`` whose sidecar JSON names its ``preset`` and ``inference.max_res``."""
+    of a shipped ``.safetensors`` that names its ``preset`` and ``inference.max_res`` (in its header or a sidecar JSON;
+    ``GeoUniPS.from_pretrained`` reads them, once)."""
     run_dir = Path(run_dir)
     if run_dir.suffix == ".safetensors":
         return _load_shipped(run_dir)
@@ -80,16 +80,19 @@ def load_run(run_dir: str | Path) -> tuple[nn.Module, TrainConfig, str]:
 def _load_shipped(path: Path) -> tuple[nn.Module, TrainConfig, str]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such weights file")
-    meta = read_sidecar(path)  # the file's own settings over its sidecar's; checked, the file named in an error
-    if "preset" not in meta:
+    model = GeoUniPS.from_pretrained(path)
+    settings = model.pretrained_settings  # the file's own settings over its sidecar's, as loaded
+    if "preset" not in settings:
         raise ValueError(f"{path}: names no \"preset\" in its header or a sidecar {path.with_suffix('.json').name} "
                          "(shipped weights name theirs)")
-    model = GeoUniPS.from_pretrained(path, meta["preset"])
-    inference = meta.get("inference", {})
+    if settings["preset"] != model.preset:
+        raise CheckpointError(f"{path}: names preset {settings['preset']!r}, but its tensors are preset "
+                              f"{model.preset!r}")
+    inference = settings.get("inference", {})
     # The size the weights were trained at: their tile (a model trained on tiles runs on larger images in tiles
     # of that size, or as one tile with the decoder at every pixel), else their working size.
     size = int(inference.get("tile_size", inference.get("max_res", 64)))
-    return model, TrainConfig(data=(str(path),), preset=meta["preset"], image_size=size), f"shipped {path.name}"
+    return model, TrainConfig(data=(str(path),), preset=model.preset, image_size=size), f"shipped {path.name}"
 
 
 def _object_with_gt_mask(obj: PSObject) -> PSObject:

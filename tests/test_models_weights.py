@@ -1,0 +1,115 @@
+"""One road for weights (issue 35): a file's kind recognised in one place, a file's own preset checked alone, and
+``GeoUniPS.from_pretrained`` the one entry that ``load_model``, the Table-4 reader and ``train --init`` go through."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from helpers import save_micro_checkpoint
+
+from geoprior import CheckpointError, GeoUniPS
+from geoprior.checkpoint import read_weights_file, save_safetensors
+from geoprior.models import geounips, sidecar
+from geoprior.models.pretrained import load_model
+from geoprior.models.sidecar import CHECKPOINT_FORMAT, identify_weights, settings_metadata
+from geoprior.train.model_setup import load_init, model_state
+from geoprior.train.table4 import load_run
+
+
+@pytest.fixture(scope="module")
+def micro() -> GeoUniPS:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        return GeoUniPS.from_preset("micro").eval()
+
+
+def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_the_kind_of_a_weights_file_is_recognised_in_one_place(micro, tmp_path: Path) -> None:
+    state = micro.state_dict()
+    objects = {
+        "geounips": {"module." + k: v for k, v in state.items()},  # also holds VGGT's sentinel: a whole model first
+        "vggt-1b": {"aggregator.camera_token": torch.zeros(1, 2, 1, 8), "camera_head.w": torch.zeros(1)},
+        "training": {"format": CHECKPOINT_FORMAT, "step": 3, "model": state, "optimizer": {}},
+        "moge": {"model_config": {"encoder": "dinov2_vits14"}, "model": {"backbone.cls_token": torch.zeros(1, 1, 8)}},
+        "other": {"conv1.weight": torch.zeros(4, 3, 3, 3)},
+    }
+    for name, obj in objects.items():
+        assert identify_weights(obj).name == name
+        torch.save(obj, tmp_path / f"{name}.pt")
+        assert identify_weights(read_weights_file(tmp_path / f"{name}.pt")).name == name
+    save_safetensors(micro, tmp_path / "w.safetensors")
+    assert identify_weights(read_weights_file(tmp_path / "w.safetensors")).name == "geounips"
+    assert identify_weights({"state_dict": objects["geounips"]}).name == "geounips"  # a lone wrapper is looked into
+    for name, said in (("vggt-1b", "VGGT-1B"), ("training", "training checkpoint"), ("moge", "MoGe")):
+        with pytest.raises(CheckpointError, match=f"{name}.pt: this is .*{said}.*not a GeoUniPS checkpoint"):
+            GeoUniPS.from_pretrained(tmp_path / f"{name}.pt")
+    with pytest.raises(CheckpointError, match="other.pt: not a GeoUniPS checkpoint"):
+        GeoUniPS.from_pretrained(tmp_path / "other.pt")
+
+
+def test_a_file_that_names_its_preset_is_checked_against_that_preset_alone(micro, tmp_path: Path,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    checked: list[list[str] | None] = []
+    match_presets = geounips.match_presets
+    monkeypatch.setattr(geounips, "match_presets",
+                        lambda sd, presets=None: checked.append(presets) or match_presets(sd, presets))
+    settings = {"preset": "micro", "inference": {"max_res": 48}}
+    path = save_safetensors(micro, tmp_path / "w.safetensors", metadata=settings_metadata(settings))
+    model = GeoUniPS.from_pretrained(path)
+    assert model.preset == "micro" and checked == [["micro"]]  # no other preset built or compared
+    assert model.pretrained_settings == settings and model.inference_defaults.max_res == 48
+    stale = save_safetensors(micro, tmp_path / "stale.safetensors", metadata=settings_metadata({"preset": "tiny"}))
+    checked.clear()
+    assert GeoUniPS.from_pretrained(stale).preset == "micro"  # a preset that does not fit is inferred, as before
+    assert checked == [["tiny"], None]
+
+
+def test_load_model_and_the_table4_reader_read_the_settings_once(micro, tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """They take what from_pretrained read (``model.pretrained_settings``) instead of reading the file again."""
+    reads: list[Path] = []
+    header = sidecar.safetensors_metadata
+    monkeypatch.setattr(sidecar, "safetensors_metadata", lambda path: reads.append(Path(path)) or header(path))
+    path = save_safetensors(micro, tmp_path / "w.safetensors",
+                            metadata=settings_metadata({"preset": "micro", "inference": {"tile_size": 32}}))
+    model, source = load_model(path)
+    assert source["preset"] == "micro" and model.inference_defaults.tile_size == 32 and reads == [path]
+    reads.clear()
+    model, cfg, note = load_run(path)
+    assert cfg.preset == "micro" and cfg.image_size == 32 and note == "shipped w.safetensors" and reads == [path]
+    wrong = save_safetensors(micro, tmp_path / "wrong.safetensors", metadata=settings_metadata({"preset": "tiny"}))
+    with pytest.raises(CheckpointError, match="names preset 'tiny', but its tensors are preset 'micro'"):
+        load_run(wrong)
+
+
+def test_init_from_a_whole_model_takes_the_from_pretrained_road(micro, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[Path] = []
+    from_pretrained = GeoUniPS.from_pretrained.__func__  # type: ignore[attr-defined]
+
+    def spy(cls, path, *args, **kwargs):
+        calls.append(Path(path))
+        return from_pretrained(cls, path, *args, **kwargs)
+
+    monkeypatch.setattr(GeoUniPS, "from_pretrained", classmethod(spy))
+    ckpt = save_micro_checkpoint(tmp_path / "ckpt.pytmodel")
+    fresh = GeoUniPS.from_preset("micro")
+    load_init(fresh, ckpt)
+    assert calls == [ckpt] and _same_weights(fresh, GeoUniPS.from_pretrained(ckpt, "micro"))
+    calls.clear()
+    full = {"format": CHECKPOINT_FORMAT, "step": 7, "model": model_state(micro, include_frozen=True)}
+    torch.save(full, tmp_path / "full.pt")
+    load_init(fresh, tmp_path / "full.pt")  # a training checkpoint that kept every tensor
+    assert _same_weights(fresh, micro) and calls == []
+    torch.save(full | {"model": model_state(micro, include_frozen=False)}, tmp_path / "part.pt")
+    with pytest.raises(CheckpointError, match="without frozen weights cannot initialise"):
+        load_init(fresh, tmp_path / "part.pt")
+    torch.save({"conv1.weight": torch.zeros(4, 3, 3, 3)}, tmp_path / "resnet.pth")
+    with pytest.raises(CheckpointError, match="resnet.pth: not a GeoUniPS checkpoint"):
+        load_init(fresh, tmp_path / "resnet.pth")
