@@ -200,6 +200,15 @@ def test_a_known_name_loads_with_its_entry_preset_and_filter_not_by_matching_sha
     assert hub.locate_weights(path)[1] is None  # a local path: what it is comes from the file
     with pytest.raises(AssertionError, match="matched against the presets"):
         GeoUniPS.from_pretrained("marcotam2002/geounips", filename="other.pt")  # no entry: its preset is inferred
+    # the commands' roads keep the entry: load_model passes the name on, convert writes the entry's preset
+    from geoprior.checkpoint import safetensors_metadata
+    from geoprior.models.pretrained import load_model
+
+    model, source = load_model("geounips")
+    assert source["preset"] == "micro" and source["checkpoint"] == str(path) and model.pretrained_path == path
+    filtered.clear()
+    assert main(["convert", "geounips", str(tmp_path / "paper.safetensors")]) == 0 and len(filtered) == 1
+    assert json.loads(safetensors_metadata(tmp_path / "paper.safetensors")["geoprior"]) == {"preset": "micro"}
 
 
 def test_every_known_entry_names_a_preset_and_a_key_filter_that_exist(cache, tmp_path):

@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import inspect
+import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -11,9 +14,13 @@ from helpers import save_micro_checkpoint
 
 from geoprior import CheckpointError, GeoUniPS
 from geoprior.checkpoint import read_weights_file, save_safetensors
+from geoprior.cli import main
+from geoprior.cli import weights as weights_cli
+from geoprior.cli.demo import describe_checkpoint
 from geoprior.models import geounips, sidecar
 from geoprior.models.pretrained import load_model
-from geoprior.models.sidecar import CHECKPOINT_FORMAT, identify_weights, settings_metadata
+from geoprior.models.sidecar import CHECKPOINT_FORMAT, identify_weights, read_sidecar, settings_metadata
+from geoprior.train import model_setup
 from geoprior.train.model_setup import load_init, model_state
 from geoprior.train.table4 import load_run
 
@@ -88,16 +95,45 @@ def test_load_model_and_the_table4_reader_read_the_settings_once(micro, tmp_path
         load_run(wrong)
 
 
-def test_init_from_a_whole_model_takes_the_from_pretrained_road(micro, tmp_path: Path,
-                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+def _spy(monkeypatch: pytest.MonkeyPatch, owner: object, name: str) -> list[Path]:
+    """The first argument (a path) of every call of ``owner.name`` from now on (a classmethod stays one)."""
     calls: list[Path] = []
-    from_pretrained = GeoUniPS.from_pretrained.__func__  # type: ignore[attr-defined]
+    attribute = inspect.getattr_static(owner, name)
+    function = attribute.__func__ if isinstance(attribute, classmethod) else attribute
 
-    def spy(cls, path, *args, **kwargs):
-        calls.append(Path(path))
-        return from_pretrained(cls, path, *args, **kwargs)
+    def spy(*args, **kwargs):
+        calls.append(Path(args[1] if isinstance(attribute, classmethod) else args[0]))
+        return function(*args, **kwargs)
 
-    monkeypatch.setattr(GeoUniPS, "from_pretrained", classmethod(spy))
+    monkeypatch.setattr(owner, name, classmethod(spy) if isinstance(attribute, classmethod) else spy)
+    return calls
+
+
+def test_load_model_the_table4_reader_and_convert_take_the_one_road(micro, tmp_path: Path, capsys,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """load_model and table4's shipped reader call GeoUniPS.from_pretrained; convert writes what read_pretrained
+    (from_pretrained's own reading) found; none of them reads the file's settings or matches presets on its own."""
+    path = save_safetensors(micro, tmp_path / "w.safetensors",
+                            metadata=settings_metadata({"preset": "micro", "inference": {"tile_size": 32}}))
+    loads = _spy(monkeypatch, GeoUniPS, "from_pretrained")
+    reads = _spy(monkeypatch, geounips, "read_pretrained")
+    model, source = load_model(path)
+    assert loads == [path] and reads == [path] and source["checkpoint"] == str(path)
+    assert _same_weights(model, micro) and model.pretrained_path == path
+    loads.clear(), reads.clear()
+    model, cfg, _ = load_run(path)
+    assert loads == [path] and reads == [path] and _same_weights(model, micro) and cfg.image_size == 32
+    loads.clear(), reads.clear()
+    monkeypatch.setattr(weights_cli, "read_pretrained", geounips.read_pretrained)  # the module's name, spied
+    assert main(["convert", str(path), str(tmp_path / "out.safetensors")]) == 0
+    assert reads == [path] and loads == [] and "preset micro" in capsys.readouterr().out
+    assert read_sidecar(tmp_path / "out.safetensors") == read_sidecar(path)
+
+
+def test_init_from_a_whole_model_reads_it_as_from_pretrained_does(micro, tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(model_setup, "read_pretrained", geounips.read_pretrained)
+    calls = _spy(monkeypatch, model_setup, "read_pretrained")
     ckpt = save_micro_checkpoint(tmp_path / "ckpt.pytmodel")
     fresh = GeoUniPS.from_preset("micro")
     load_init(fresh, ckpt)
@@ -113,3 +149,31 @@ def test_init_from_a_whole_model_takes_the_from_pretrained_road(micro, tmp_path:
     torch.save({"conv1.weight": torch.zeros(4, 3, 3, 3)}, tmp_path / "resnet.pth")
     with pytest.raises(CheckpointError, match="resnet.pth: not a GeoUniPS checkpoint"):
         load_init(fresh, tmp_path / "resnet.pth")
+
+
+def test_a_copy_of_our_weights_without_its_sidecar_runs_as_the_original(micro, tmp_path: Path) -> None:
+    """What we write carries its preset and inference settings in its header: a copy alone loads as the original,
+    a sidecar that says otherwise loses to the file, and old weights that have only a sidecar still load."""
+    settings = {"preset": "micro", "inference": {"max_res": 48, "tile_size": 16}, "what": "a micro model"}
+    ours = save_safetensors(micro, tmp_path / "ours.safetensors", metadata=settings_metadata(settings))
+    alone = tmp_path / "copy" / "ours.safetensors"
+    alone.parent.mkdir()
+    shutil.copy(ours, alone)
+    assert not alone.with_suffix(".json").exists()
+    model = GeoUniPS.from_pretrained(alone)
+    assert model.preset == "micro" and model.pretrained_settings == settings and _same_weights(model, micro)
+    assert (model.inference_defaults.max_res, model.inference_defaults.tile_size) == (48, 16)
+    assert describe_checkpoint(alone, model.pretrained_settings) == describe_checkpoint(alone) == "a micro model"
+    # a sidecar beside the copy that says otherwise on every key: the file wins on each
+    alone.with_suffix(".json").write_text(json.dumps({"preset": "tiny", "inference": {"max_res": 96},
+                                                      "what": "stale notes"}))
+    model = GeoUniPS.from_pretrained(alone)
+    assert model.preset == "micro" and model.pretrained_settings == settings and model.inference_defaults.max_res == 48
+    # an old file: no header, its sidecar alone says how to run it
+    old = save_safetensors(micro, tmp_path / "old.safetensors")
+    old.with_suffix(".json").write_text(json.dumps({"preset": "micro", "inference": {"max_res": 40}}))
+    model = GeoUniPS.from_pretrained(old)
+    assert model.preset == "micro" and model.inference_defaults.max_res == 40 and _same_weights(model, micro)
+    model, source = load_model(old)
+    assert source["preset"] == "micro" and model.pretrained_settings == {"preset": "micro",
+                                                                         "inference": {"max_res": 40}}

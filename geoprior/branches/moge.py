@@ -7,7 +7,7 @@ from pathlib import Path
 
 from torch import Tensor
 
-from ..checkpoint import CheckpointError, read_weights_file
+from ..checkpoint import CheckpointError, read_weights_file, state_dict_of
 from ..config import MoGeConfig
 from .dinov2 import DinoV2
 from .vit import DinoV2Backbone, spread_taps
@@ -88,10 +88,7 @@ def read_moge_file(path: str | Path) -> tuple[dict | None, dict[str, Tensor]]:
         obj = obj["model"]
     if not isinstance(obj, Mapping) or not obj:
         raise CheckpointError(f"{path}: expected a MoGe file {{'model_config', 'model'}} or a mapping of tensors")
-    bad = [k for k, v in obj.items() if not isinstance(v, Tensor)]
-    if bad:
-        raise CheckpointError(f"{path}: entries that are not tensors: {bad[:12]}")
-    return (dict(config) if config is not None else None), dict(obj)
+    return (dict(config) if config is not None else None), state_dict_of(obj, source=str(path))
 
 
 def moge_file_version(state_dict: Mapping[str, Tensor], *, source: str = "state dict") -> int:

@@ -9,30 +9,24 @@ from pathlib import Path
 from geoprior.checkpoint import read_state_dict, save_safetensors
 from geoprior.errors import UsageError
 from geoprior.hub import KNOWN_WEIGHTS, cached_path, resolve_weights
-from geoprior.models import infer_preset, match_presets
-from geoprior.models.sidecar import (
-    closest_preset,
-    problem_summary,
-    read_geounips_state_dict,
-    read_sidecar,
-    settings_metadata,
-)
+from geoprior.models import match_presets
+from geoprior.models.geounips import read_pretrained
+from geoprior.models.sidecar import closest_preset, problem_summary, read_geounips_state_dict, settings_metadata
 
 __all__ = ["register"]
 
 def _cmd_convert(args: argparse.Namespace) -> int:
-    src, dst = resolve_weights(args.checkpoint), Path(args.output)
+    dst = Path(args.output)
     if dst.suffix != ".safetensors":
         raise UsageError(f"{dst}: the output name must end in .safetensors")
     if dst.exists() and not args.overwrite:
         raise UsageError(f"{dst}: exists; pass --overwrite to replace it")
     if not dst.parent.is_dir():
         raise UsageError(f"{dst.parent}: output folder does not exist")
-    sd = read_geounips_state_dict(src)
-    notes = read_sidecar(src)  # how to run the weights travels inside the new file, so a copy of it keeps it
-    preset = infer_preset(sd, preset=args.preset, source=str(src), prefer=notes.get("preset"))
-    save_safetensors(sd, dst, metadata=settings_metadata({**notes, "preset": preset}))
-    print(f"{src} -> {dst}: {len(sd)} tensors, preset {preset}")
+    found = read_pretrained(args.checkpoint, args.preset or "auto")  # from_pretrained's reading: preset, settings
+    # how to run the weights travels inside the new file, so a copy of it keeps it
+    save_safetensors(found.state_dict, dst, metadata=settings_metadata({**found.settings, "preset": found.preset}))
+    print(f"{found.path} -> {dst}: {len(found.state_dict)} tensors, preset {found.preset}")
     return 0
 
 

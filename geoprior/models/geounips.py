@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
@@ -19,7 +20,10 @@ from ..precision import PrecisionLike, PrecisionPolicy, at_least_float32
 from ..presets import get_config, list_presets
 from .sidecar import Problems, closest_preset, problem_summary, read_geounips_state_dict, read_sidecar
 
-__all__ = ["GeoUniPS", "encoder_input", "infer_preset", "match_presets"]
+if TYPE_CHECKING:
+    from ..hub import KnownWeights
+
+__all__ = ["GeoUniPS", "PretrainedFile", "encoder_input", "infer_preset", "match_presets", "read_pretrained"]
 
 # Our module path -> official checkpoint prefix; state_dict() speaks the official names, in the official order.
 _OFFICIAL_NAMES = (
@@ -103,6 +107,8 @@ class GeoUniPS(nn.Module):
         #: What the weights file said about itself when :meth:`from_pretrained` loaded it (its header's settings
         #: over its sidecar's: ``preset``, ``inference``, notes); {} for fresh weights.
         self.pretrained_settings: dict[str, Any] = {}
+        #: The local file :meth:`from_pretrained` read (a name or repo id resolved); None for fresh weights.
+        self.pretrained_path: Path | None = None
         self.register_state_dict_post_hook(_state_dict_hook)
         self.register_load_state_dict_pre_hook(_load_hook)
         self.precision = "fp32"
@@ -142,38 +148,29 @@ class GeoUniPS(nn.Module):
                         filename: str | None = None, revision: str | None = None, sha256: str | None = None,
                         device=None, dtype=None) -> "GeoUniPS":
         """Official ``ckpt.pytmodel`` (keys may carry ``module.``) or our ``.safetensors``, loaded strictly: the one
-        road for GeoUniPS weights (``geoprior predict``, ``ablation`` and ``train --init`` load through it).
+        road for GeoUniPS weights (``geoprior predict`` / ``eval`` / ``demo``, ``convert``, ``ablation`` and
+        ``train --init`` load through it).
 
         ``name_or_path``: a file, a folder, a known name (``"geounips"``) or a Hub repo id
         (``"marcotam2002/geounips"``, ``org/name@rev/file``), see :func:`geoprior.hub.locate_weights`.
         ``config="auto"``: a known file's preset and key filter come from its :data:`~geoprior.hub.KNOWN_WEIGHTS`
         entry; another file's preset is the one it names if that fits, else inferred from its keys and shapes
-        (:func:`infer_preset`). What the file says about itself (:func:`~geoprior.models.sidecar.read_sidecar`: its
-        safetensors header over its sidecar ``<stem>.json``) is kept as :attr:`pretrained_settings` and sets
+        (:func:`infer_preset`); :func:`read_pretrained` finds all this. What the file says about itself
+        (:func:`~geoprior.models.sidecar.read_sidecar`: its safetensors header over its sidecar ``<stem>.json``) is
+        kept as :attr:`pretrained_settings` (the file read: :attr:`pretrained_path`) and sets
         :attr:`inference_defaults` (e.g. the demo model's 64 / 64), which :class:`~geoprior.Predictor` uses.
         One copy of the weights: the model is built with its parameters on the meta device and takes the
         file's (memory-mapped) tensors, each converted alone when ``dtype`` / ``device`` differ.
         """
         from ..checkpoint import parameters_on_meta
-        from ..hub import locate_weights
 
-        path, known = locate_weights(name_or_path, filename=filename, revision=revision, sha256=sha256)
-        if known is not None and known.preset is None:
-            raise CheckpointError(f"{path}: known weights {known.name!r} are not a GeoUniPS model "
-                                  f"({known.description}); load them with {known.loader}")
-        sd = read_geounips_state_dict(path, key_filter=known.load_key_filter() if known else None)
-        settings = read_sidecar(path)
-        if known is not None and config == "auto":
-            config = known.preset  # the published file's architecture, not a match against every preset
-        elif isinstance(config, str):  # "auto" infers; a name is checked first, for an error naming the preset
-            config = infer_preset(sd, preset=None if config == "auto" else config, prefer=settings.get("preset"),
-                                  source=str(path))
+        found = read_pretrained(name_or_path, config, filename=filename, revision=revision, sha256=sha256)
         with parameters_on_meta():
-            model = cls(get_config(config))
-        load_strict(model, sd, source=str(path), dtype=dtype, device=device)
-        model.preset = config if isinstance(config, str) else None
-        model.pretrained_settings = settings
-        model.inference_defaults = InferenceDefaults.from_sidecar(settings)
+            model = cls(get_config(found.config))
+        load_strict(model, found.state_dict, source=str(found.path), dtype=dtype, device=device)
+        model.preset = found.preset
+        model.pretrained_path, model.pretrained_settings = found.path, found.settings
+        model.inference_defaults = InferenceDefaults.from_sidecar(found.settings)
         return model.to(device=device, dtype=dtype).eval()
 
     # ----------------------------------------------------------------- inference
@@ -337,6 +334,46 @@ def match_presets(state_dict: Mapping[str, Tensor], presets: Sequence[str] | Non
         problems[name] = check_state_dict(_ShapeOnly(_preset_shapes(name)), state_dict)  # type: ignore[arg-type]
     matches = [n for n, (a, b, c) in problems.items() if not (a or b or c)]
     return matches, problems
+
+
+@dataclass(frozen=True)
+class PretrainedFile:
+    """What :meth:`GeoUniPS.from_pretrained` reads before it builds: the local file, its GeoUniPS tensors (official
+    names, through the key filter), the ``config`` they are (a preset name, or the config given), what the file says
+    about itself (:func:`~geoprior.models.sidecar.read_sidecar`) and its :data:`~geoprior.hub.KNOWN_WEIGHTS` entry
+    (None: not a published file)."""
+
+    path: Path
+    state_dict: dict[str, Tensor]
+    config: str | GeoUniPSConfig
+    settings: dict[str, Any]
+    known: KnownWeights | None = None
+
+    @property
+    def preset(self) -> str | None:
+        return self.config if isinstance(self.config, str) else None
+
+
+def read_pretrained(name_or_path: str | Path, config: str | GeoUniPSConfig = "auto", *, filename: str | None = None,
+                    revision: str | None = None, sha256: str | None = None) -> PretrainedFile:
+    """Weights named as :meth:`GeoUniPS.from_pretrained` takes them, identified once: the file found
+    (:func:`geoprior.hub.locate_weights`), its tensors, its preset and its settings, nothing built or loaded.
+    ``from_pretrained`` loads what this returns; ``geoprior convert`` writes it and ``train --init`` copies it into a
+    model it already has. ``config``: as :meth:`GeoUniPS.from_pretrained`."""
+    from ..hub import locate_weights
+
+    path, known = locate_weights(name_or_path, filename=filename, revision=revision, sha256=sha256)
+    if known is not None and known.preset is None:
+        raise CheckpointError(f"{path}: known weights {known.name!r} are not a GeoUniPS model "
+                              f"({known.description}); load them with {known.loader}")
+    sd = read_geounips_state_dict(path, key_filter=known.load_key_filter() if known else None)
+    settings = read_sidecar(path)
+    if known is not None and config == "auto":
+        config = known.preset  # the published file's architecture, not a match against every preset
+    elif isinstance(config, str):  # "auto" infers; a name is checked first, for an error naming the preset
+        config = infer_preset(sd, preset=None if config == "auto" else config, prefer=settings.get("preset"),
+                              source=str(path))
+    return PretrainedFile(path, sd, config, settings, known)
 
 
 def infer_preset(state_dict: Mapping[str, Tensor], *, preset: str | None = None, prefer: str | None = None,

@@ -13,7 +13,6 @@ from typing import Any
 import torch
 
 from ..errors import UsageError
-from ..hub import resolve_weights
 from ..io.digest import file_digest
 from ..presets import list_presets
 from .geounips import GeoUniPS
@@ -44,9 +43,10 @@ def load_model(checkpoint: str | Path | None, preset: str | None = None, *, rand
                seed: int = 0) -> tuple[GeoUniPS, dict[str, Any]]:
     """The model for predict/eval and a description of where its weights came from.
 
-    ``checkpoint`` (or :func:`default_checkpoint`) is loaded strictly; ``preset`` None: the preset is inferred
-    from the checkpoint's keys and shapes. Without a checkpoint, fresh random weights (seeded, without touching
-    the global RNG) only if ``random_weights``; otherwise a :class:`UsageError` says what to pass.
+    ``checkpoint`` (or :func:`default_checkpoint`) is loaded strictly by :meth:`GeoUniPS.from_pretrained`;
+    ``preset`` None: the preset is a known file's, the one the file names, or inferred from its keys and shapes.
+    Without a checkpoint, fresh random weights (seeded, without touching the global RNG) only if
+    ``random_weights``; otherwise a :class:`UsageError` says what to pass.
 
     The description is part of a result's identity: ``checkpoint`` (the path), ``checkpoint_digest`` (the
     content hash of the weights file, read once here, so new weights at the same path are another model),
@@ -56,9 +56,10 @@ def load_model(checkpoint: str | Path | None, preset: str | None = None, *, rand
         raise UsageError(f"unknown preset {preset!r}; known: {', '.join(list_presets())}")
     if checkpoint is not None and random_weights:
         raise UsageError("--random-weights and --checkpoint exclude each other")
-    path = resolve_weights(checkpoint) if checkpoint is not None else (None if random_weights else default_checkpoint())
-    if path is not None:
-        model = GeoUniPS.from_pretrained(path, config=preset or "auto")
+    weights = checkpoint if checkpoint is not None else (None if random_weights else default_checkpoint())
+    if weights is not None:  # a name or repo id goes to from_pretrained as it is: a known file keeps its entry
+        model = GeoUniPS.from_pretrained(weights, config=preset or "auto")
+        path = model.pretrained_path
         _logger.info("loaded %s as preset %s", path, model.preset)
         return model, {"checkpoint": str(path), "checkpoint_digest": file_digest(path), "preset": model.preset,
                        "random_weights": False}

@@ -12,6 +12,7 @@ from torch import Tensor, nn
 from geoprior.branches import MoGeBackbone, TimmBackbone
 from geoprior.checkpoint import CheckpointError, load_strict, read_weights_file, state_dict_of
 from geoprior.models import GeoUniPS, get_config
+from geoprior.models.geounips import read_pretrained
 from geoprior.models.sidecar import identify_weights
 
 from .settings import TrainConfig
@@ -63,7 +64,7 @@ def load_model_state(model: nn.Module, state: Mapping[str, Tensor], *, source: s
 def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> None:
     """Initialise ``model`` from a weight file, strictly.
 
-    Official ``ckpt.pytmodel`` or our ``.safetensors`` (whole model, read by ``GeoUniPS.from_pretrained``), a
+    Official ``ckpt.pytmodel`` or our ``.safetensors`` (whole model, read as ``GeoUniPS.from_pretrained`` reads it), a
     VGGT-1B ``model.pt`` (geometry backbone only), a MoGe ``model.pt`` (a MoGe geometry backbone), or a training
     checkpoint of ours that holds every tensor (``save_frozen``); the file's kind is
     :func:`~geoprior.models.sidecar.identify_weights`'s. A preset whose geometry backbone is a timm ViT also takes
@@ -99,8 +100,8 @@ def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> 
     elif projector:
         raise CheckpointError(f"{path}: init_projector needs a geometry-task backbone.safetensors "
                               "(geoprior train --task geometry), not a whole model")
-    else:  # a whole GeoUniPS, on the road every GeoUniPS file takes (another kind is named by it)
-        load_strict(model, GeoUniPS.from_pretrained(path, model.config).state_dict(), source=str(path))
+    else:  # a whole GeoUniPS, read as from_pretrained reads it (which names another kind of file)
+        load_strict(model, read_pretrained(path, model.config).state_dict, source=str(path))
         _logger.info("initialised from %s", path)
 
 
