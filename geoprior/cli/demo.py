@@ -13,7 +13,9 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -23,7 +25,7 @@ from geoprior.eval.runner import run_object
 from geoprior.io import read_object, write_error_map, write_tiled_preview
 from geoprior.io.atomic import atomic_write, atomic_write_text
 from geoprior.io.normal_maps import write_normal_png
-from geoprior.models.pretrained import default_checkpoint, load_model
+from geoprior.models.pretrained import default_checkpoint, load_model, read_sidecar
 from geoprior.predict import Predictor, select_images
 from geoprior.render.blob import render_blob, write_diligent
 from geoprior.shading.refine import MIN_REFINE_IMAGES, refine_with_shading
@@ -57,14 +59,12 @@ def _blank(label: str, size: int) -> np.ndarray:
     return _panel(tile, label, size)
 
 
-def describe_checkpoint(checkpoint: Path) -> str:
-    """One line on what a checkpoint is: its sidecar's ``"what"`` entry, else its path."""
-    sidecar = Path(checkpoint).with_suffix(".json")
-    if sidecar.is_file():
-        what = json.loads(sidecar.read_text()).get("what")
-        if what:
-            return str(what)
-    return f"GeoUniPS weights from {checkpoint}"
+def describe_checkpoint(checkpoint: Path, settings: Mapping[str, Any] | None = None) -> str:
+    """One line on what a checkpoint is: the ``"what"`` it says about itself (``settings``, as
+    ``GeoUniPS.from_pretrained`` read them into ``pretrained_settings``; None: read now, its header over its sidecar),
+    else its path."""
+    what = (read_sidecar(checkpoint) if settings is None else settings).get("what")
+    return str(what) if what else f"GeoUniPS weights from {checkpoint}"
 
 
 def _error_bgr(err: np.ndarray, mask: np.ndarray, vmax: float = 30.0) -> np.ndarray:
@@ -94,9 +94,9 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
     if ckpt is not None:
         model, _ = load_model(ckpt)
         model.to(device)
-        no_sidecar = not Path(ckpt).with_suffix(".json").is_file()  # then run at the scene's own size
-        methods.append(("geounips", Predictor(model, max_res=size if no_sidecar else None,
-                                              tile_size=size if no_sidecar else None)))
+        unsaid = "inference" not in model.pretrained_settings  # then run at the scene's own size
+        methods.append(("geounips", Predictor(model, max_res=size if unsaid else None,
+                                              tile_size=size if unsaid else None)))
         methods.append(("geounips+shading", None))  # refines the GeoUniPS run just before it
     else:
         print("no GeoUniPS weights found (no --checkpoint, no shipped demo model): running Woodham only",
@@ -141,7 +141,7 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
         rows.append(np.concatenate(row, axis=1))
     if ckpt is not None:
         results["checkpoint"] = str(ckpt)
-        results["model"] = describe_checkpoint(Path(ckpt))
+        results["model"] = describe_checkpoint(Path(ckpt), model.pretrained_settings)
     summary = np.concatenate(rows, axis=0)
     atomic_write(out / "summary.png", lambda tmp: _imwrite(tmp, summary), overwrite=True)
     atomic_write_text(out / "results.json", json.dumps(results, indent=2), overwrite=True)
