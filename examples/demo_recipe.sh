@@ -167,8 +167,10 @@ ship_field() {  # ship SHIP_RUN (field or field_crops; default field) only if, a
   # Table 4's two sets are no worse, and the default pipeline (network + stage) on the real captures is no worse at
   # K = 16
   nice -n 19 $PY - "$RUNS" "$REPO" "${SHIP_RUN:-field}" "$FIELD_STEPS" "$FIELD_SIZE" <<'PYEOF'
-import json, shutil, sys
+import json, sys
 from pathlib import Path
+from geoprior.checkpoint import read_state_dict, save_safetensors
+from geoprior.models.sidecar import settings_metadata
 runs, repo, name, steps, size = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], sys.argv[4], sys.argv[5]
 table = json.loads((runs / "table_field.json").read_text())["runs"]
 rows = {label.split(" (")[0].split("=")[0]: r for label, r in table.items()}
@@ -188,7 +190,6 @@ if why or new["note"] != "final":
     sys.exit(0)
 weights = repo / "geoprior" / "weights"
 sidecar = json.loads((weights / "demo.json").read_text())
-shutil.copyfile(runs / name / "model.safetensors", weights / "demo.safetensors")
 crops = " with half of the samples cropped inside the object" if name == "field_crops" else ""
 sidecar["what"] += (f"; then fine-tuned here on {size}² renders lit like a dark-room capture (geoprior render "
                     f"--capture) beside the first data{crops}")
@@ -196,6 +197,8 @@ stages = "field_data field" + (" field_crops" if name == "field_crops" else "")
 sidecar["recipe"] += f", then FIELD_STEPS={steps} FIELD_SIZE={size} examples/demo_recipe.sh {stages}"
 sidecar["heldout_mae_deg"] = {k: sum(new["by_test"][t][k] for t in table4) / len(table4) for k in new["mean"]}
 sidecar["real_dev_mae_deg"] = {k: {"network": v[0], "default": v[1]} for k, v in real_new.items()}
+save_safetensors(read_state_dict(runs / name / "model.safetensors"), weights / "demo.safetensors",
+                 metadata=settings_metadata(sidecar))  # the settings in the file's header too, as ship writes them
 (weights / "demo.json").write_text(json.dumps(sidecar, indent=2) + "\n")
 print("shipped", name, "as", weights / "demo.safetensors")
 PYEOF
@@ -230,8 +233,10 @@ eval_capture() {  # the runs and least squares on the capture-like held-out scen
 
 ship() {  # copy dual_prior into geoprior/weights/ only if the table says it is best (else say why and stop)
   nice -n 19 $PY - "$RUNS" "$REPO" "$STEPS" "$PRE_STEPS" <<'PYEOF'
-import json, shutil, sys
+import json, sys
 from pathlib import Path
+from geoprior.checkpoint import read_state_dict, save_safetensors
+from geoprior.models.sidecar import settings_metadata
 runs, repo, steps, pre_steps = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], sys.argv[4]
 table = json.loads((runs / "table4.json").read_text())["runs"]
 rows = {label.split(" (")[0].split("=")[0]: r for label, r in table.items()}
@@ -244,14 +249,17 @@ if why or "final" not in rows["dual, pretrained frozen prior"]["note"]:
     print("not shipping: the pretrained-prior model is not better everywhere / not finished:", *why, sep="\n  ")
     sys.exit(0)
 weights = repo / "geoprior" / "weights"
-shutil.copyfile(runs / "dual_prior" / "model.safetensors", weights / "demo.safetensors")
-(weights / "demo.json").write_text(json.dumps({
+sidecar = {
     "preset": "demo", "inference": {"max_res": 512, "tile_size": 64, "scalable": False, "pixel_samples": 1024},
     "what": "GeoUniPS 'demo' trained on this CPU on our rendered scenes; its small geometry branch was pretrained "
             "on depth + normals (geoprior train --task geometry): the backbone is frozen, as VGGT is in GeoUniPS, "
             "and the projector started from the pretrained one",
     "recipe": f"STEPS={steps} PRE_STEPS={pre_steps} examples/demo_recipe.sh render train eval ship",
-    "heldout_mae_deg": prior}, indent=2) + "\n")
+    "heldout_mae_deg": prior}
+# the settings travel in the file's header (a copy of it alone keeps them) and in demo.json beside it, for people
+save_safetensors(read_state_dict(runs / "dual_prior" / "model.safetensors"), weights / "demo.safetensors",
+                 metadata=settings_metadata(sidecar))
+(weights / "demo.json").write_text(json.dumps(sidecar, indent=2) + "\n")
 print("shipped", weights / "demo.safetensors")
 PYEOF
 }
