@@ -82,6 +82,9 @@ def test_from_pretrained_roundtrip_official_and_safetensors(micro, tmp_path):
         assert torch.equal(loaded(images, mask, generator=1), ref)
 
 
+# the hostile pickle below is written by pickle.dump (protocol 4), and torch's weights-only reader warns on it
+# before refusing it, which is what the test checks
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol:UserWarning")
 def test_from_pretrained_fails_loudly(micro, tmp_path):
     sd = {"module." + k: v for k, v in micro.state_dict().items()}
     cases = {}
