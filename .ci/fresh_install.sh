@@ -20,6 +20,7 @@ test -s geoprior_demo/summary.png
 geoprior --help >/dev/null
 geoprior predict geoprior_demo/scene -o results
 test -s results/blobPNG/normal.png
+geoprior check geoprior_demo/scene >/dev/null  # exits 1 on a finding: the demo blob has none
 geoprior eval geoprior_demo/scene --method geounips --json eval.json
 geoprior report results -o report.html
 geoprior integrate results/blobPNG/normal.png -o surface --mask results/blobPNG/mask.png
