@@ -29,4 +29,4 @@ if geoprior render scenes --scenes 1 --size 16 2>render.err; then
   echo "geoprior render ran without mitsuba on the core install" >&2; exit 1
 fi
 grep -q "pip install 'geoprior\[render\]'" render.err || { cat render.err >&2; exit 1; }
-echo "core install: README's first command and predict/eval/report/integrate passed in $((SECONDS - start)) s"
+echo "core install: README's first command and predict/check/eval/report/integrate passed in $((SECONDS - start)) s"
