@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The README's first command on a fresh machine (issue 37): a new virtual environment (no system packages), the
 # package installed exactly as the README says (no extras), the main job on its embedded default (a 64² scene to
-# keep it short), then the README's other core-install promises: --help, predict, eval, report and integrate run,
+# keep it short), then the README's other core-install promises: --help, predict, check, eval, report and integrate run,
 # and an optional feature without its extra (render) is a message naming the extra. Fails when a module on the
 # default path imports a package that the core dependencies do not install.
 set -euo pipefail
