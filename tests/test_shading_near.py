@@ -60,3 +60,19 @@ def test_distant_lights_are_not_refitted():
     prior = np.where(scene.mask[..., None], unit(scene.normals * np.array([1, 1, 1.4])), 0)
     stats = uncalibrated_ps(_near_images(scene, 50.0), scene.mask, prior, mode="on").statistics
     assert not stats["near_light"] and "near_correction" not in stats
+
+
+def test_too_few_images_with_a_lamp_refit_nothing():
+    from geoprior.shading.near import refine_near_lights
+
+    rng = np.random.default_rng(0)
+    b = unit(rng.standard_normal((200, 3)) + np.array([0, 0, 2]))
+    lights = unit(rng.standard_normal((3, 5)).T + np.array([0, 0, 2])).T
+    intensity = np.clip(b @ lights, 0, None)
+    inliers = np.zeros((200, 5), bool)
+    inliers[:, :2] = True  # two images with values, three with none
+    positions = rng.uniform(0, 50, (200, 2))
+    near = refine_near_lights(intensity, b, lights, inliers, positions)
+    assert near.iterations == 0 and near.residual_after == near.residual_before
+    np.testing.assert_array_equal(near.b, b)
+    assert np.isnan(near.positions).all()  # no lamp was placed

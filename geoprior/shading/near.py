@@ -56,10 +56,11 @@ def light_variation(intensity: np.ndarray, b: np.ndarray, inliers: np.ndarray, p
 
 @dataclass(frozen=True)
 class NearLights:
-    """A near-light refit: b [P, 3] pseudo-normals under the point lights, positions [K, 3] of the lamps (pixels,
-    x right, y up, z toward the camera, from the fitted pixels' centroid on the plane z = 0; NaN where an image
-    had too few inliers), strengths [K] (intensity at one pixel's distance), residual_before / residual_after
-    (relative squared residual of the distant and the point-light model on the inliers), iterations."""
+    """A near-light refit: b [P, 3] pseudo-normals under the point lights, positions [K, 3] of the lamps (in the
+    frame of the pixel positions given, x right, y up, z toward the camera, the object on the plane z = 0; NaN
+    where an image had too few inliers or nothing was refitted), strengths [K] (intensity at one pixel's
+    distance), residual_before / residual_after (relative squared residual of the distant and the point-light
+    model on the inliers), iterations."""
 
     b: np.ndarray
     positions: np.ndarray
@@ -121,20 +122,23 @@ def refine_near_lights(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
     lamp (position and strength: damped Gauss-Newton on an even subsample of ``max_pixels`` pixels, started
     ``start_distance`` object radii away along its distant light) and each pixel's b under the lamps' light at
     its position on the plane z = 0, until the residual improves by less than ``tol`` (relative) or after
-    ``iterations``. A point light has no GBR ambiguity, so the alternation also moves the frame toward the
-    lamps' one."""
+    ``iterations``. Both residuals are over the images with a lamp (16 inliers or more); with fewer than 3 such
+    images nothing is refitted (residual_after = residual_before). A point light has no GBR ambiguity, so the
+    alternation also moves the frame toward the lamps' one."""
     centre = positions.mean(axis=0)
     points = np.concatenate([positions - centre, np.zeros((len(positions), 1))], axis=1)
     radius = max(float(np.sqrt(len(positions) / np.pi)), 1.0)
-    weights = inliers.astype(np.float64)
+    usable = inliers.sum(axis=0) >= 16  # images with enough values to place a lamp; the rest are left out
+    weights = inliers.astype(np.float64) * usable[None]
     total = float(np.sum(weights * intensity**2)) or 1.0
     before = float(np.sum(weights * (intensity - b @ lights) ** 2)) / total
     strength = np.linalg.norm(lights, axis=0)
     distance = start_distance * radius
     lamps = np.concatenate([unit(lights.T) * distance, (strength * distance**2)[:, None]], axis=1)  # [K, 4]
-    sample = np.linspace(0, len(points) - 1, min(len(points), max_pixels)).astype(int)  # an even subsample
-    usable = inliers.sum(axis=0) >= 16
     lamps[~usable] = np.nan
+    if usable.sum() < 3:  # too few lamps to fix a pseudo-normal: nothing refitted
+        return NearLights(b, np.full((len(lamps), 3), np.nan), np.full(len(lamps), np.nan), before, before, 0)
+    sample = np.linspace(0, len(points) - 1, min(len(points), max_pixels)).astype(int)  # an even subsample
     residual, done = before, 0
     for done in range(1, iterations + 1):
         lamps[usable] = _lamp_steps(intensity[sample][:, usable], weights[sample][:, usable], b[sample],

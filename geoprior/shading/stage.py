@@ -139,8 +139,9 @@ def _near_corrected(matrix: IntensityMatrix, best: _Resolved, valid: np.ndarray)
               "residual_near": near.residual_after, "lamp_positions": lamps}
     if not applied:
         return replace(best, stats={**best.stats, "near_correction": record})
+    solved = np.isfinite(near.b).all(axis=1) & (np.linalg.norm(near.b, axis=1) > 0)  # else the distant fit's
     b = best.b.copy()
-    b[rows] = near.b
+    b[np.flatnonzero(rows)[solved]] = near.b[solved]
     normals = np.where(rows[:, None], unit(b), best.normals)
     return replace(best, b=b, normals=normals, stats={**best.stats, "near_correction": record})
 
