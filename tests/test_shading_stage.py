@@ -256,9 +256,9 @@ def test_an_ambient_light_is_measured_and_removed_rank_4():
     truth = (scale * albedo[scene.mask]).sum() / lit[:, scene.mask].sum((1, 2))  # ambient share per image
     rank4, rank3 = uncalibrated_ps(lit, scene.mask, prior, rank=4), uncalibrated_ps(lit, scene.mask, prior, rank=3)
     assert rank4.statistics["rank"] == 4 and rank3.statistics["rank"] == 3
-    assert abs(np.mean(rank4.statistics["ambient_share"]) - truth.mean()) < 0.05  # 0.533 for 0.502 measured
+    assert abs(np.mean(rank4.statistics["ambient_share"]) - truth.mean()) < 0.01  # 0.501 for 0.502 measured
     error, error3 = (mean_angular_error(r.normals, scene.normals, scene.mask) for r in (rank4, rank3))
-    assert rank4.applied and error < 0.75 * error3  # 4.4 against 8.4 measured
+    assert rank4.applied and error < 0.5 * error3  # 3.5 against 8.4 measured (4.4 before the joint steps)
     assert np.all(np.asarray(rank4.statistics["ambient"]) > 0)
     auto = uncalibrated_ps(lit, scene.mask, prior)
     assert auto.statistics["rank"] == 4 and auto.statistics["rank_reason"].startswith("rank 4: ambient share 0.5")

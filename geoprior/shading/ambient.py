@@ -10,7 +10,9 @@ fit, saturated and unreadable values; values the fit puts in shadow are fitted a
 1. a start with a free ambient per pixel (per image l_k, per pixel (A, b) by least squares; A alone trades
    against the normal's z, since the lights all face the camera, so it is only a start);
 2. the albedo-tied model I = |b| ambient_k + max(0, b . l_k): per image (ambient_k, l_k) by least squares on
-   its lit and shadowed values, per pixel b by Gauss-Newton.
+   its lit and shadowed values, per pixel b by Gauss-Newton, alternating;
+3. joint Levenberg-Marquardt steps on the same model (all unknowns at once, the pixels eliminated): the
+   alternation crawls along the direction where the ambient trades against the lights' common component.
 
 The images less |b| ambient_k are then one distant light per image again, and the rest of the stage (rank-3
 factorisation, integrability to GBR, its resolution) runs on them unchanged.
@@ -114,6 +116,61 @@ def _tied_pixels(intensity: np.ndarray, b: np.ndarray, kept: np.ndarray, shadow:
     return b
 
 
+def _tied_cost(intensity: np.ndarray, used: np.ndarray, lit: np.ndarray, b: np.ndarray, ambient: np.ndarray,
+               lights: np.ndarray) -> tuple[float, np.ndarray]:
+    """(squared residual, residual [P, K]) of the tied model on the ``used`` values (``lit`` ones with the light)."""
+    residual = (intensity - np.linalg.norm(b, axis=1)[:, None] * ambient[None] - lit * (b @ lights)) * used
+    return float(np.sum(residual**2)), residual
+
+
+def _joint_steps(intensity: np.ndarray, kept: np.ndarray, shadow: np.ndarray, b: np.ndarray, ambient: np.ndarray,
+                 lights: np.ndarray, steps: int = 5, damping: float = 1e-4
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt steps on the tied model in all its unknowns at once: every image's (ambient_k, l_k)
+    [K, 4] and every pixel's b [P, 3], the pixels eliminated by their 3 x 3 blocks (a Schur complement: a 4K x 4K
+    solve per step). Alternating the two halves crawls along the direction where an ambient trades against the
+    lights' common component (a few hundred rounds to settle); the joint step takes it at once. The values'
+    classes (``kept``: lit, ``shadow``) stay fixed. Returns (b, ambient [K], lights [3, K])."""
+    used, lit = (kept | shadow).astype(np.float64), kept.astype(np.float64)
+    count, images = intensity.shape
+    cost, residual = _tied_cost(intensity, used, lit, b, ambient, lights)
+    for _ in range(steps):
+        size = np.maximum(np.linalg.norm(b, axis=1), 1e-12)
+        # each value's derivatives: by (ambient_k, l_k) [P, K, 4] and by b [P, K, 3]
+        by_image = np.concatenate([np.broadcast_to(size[:, None, None], (count, images, 1)),
+                                   lit[..., None] * b[:, None]], axis=-1) * used[..., None]
+        by_pixel = ((b / size[:, None])[:, None] * ambient[None, :, None] + lit[..., None] * lights.T[None]) \
+            * used[..., None]
+        image_blocks = np.einsum("pki,pkj->kij", by_image, by_image)
+        pixel_blocks = np.einsum("pki,pkj->pij", by_pixel, by_pixel)
+        image_blocks += damping * np.diagonal(image_blocks, axis1=1, axis2=2)[..., None] * np.eye(4) + 1e-12 * np.eye(4)
+        pixel_blocks += damping * np.diagonal(pixel_blocks, axis1=1, axis2=2)[..., None] * np.eye(3) + 1e-12 * np.eye(3)
+        pixel_inverse = np.linalg.inv(pixel_blocks)  # [P, 3, 3]
+        image_grad = np.einsum("pki,pk->ki", by_image, residual)
+        pixel_grad = np.einsum("pki,pk->pi", by_pixel, residual)
+        # the reduced system: blockdiag(image_blocks) - sum_p C_p V_p^-1 C_p^T, C_p [4K, 3] the cross terms
+        scaled = np.einsum("pkj,pjl->pkl", by_pixel, pixel_inverse)  # [P, K, 3]
+        reduced = np.zeros((4 * images, 4 * images))
+        for j in range(3):
+            reduced -= (by_image * scaled[..., j:j + 1]).reshape(count, -1).T \
+                @ (by_image * by_pixel[..., j:j + 1]).reshape(count, -1)
+        for k in range(images):
+            reduced[4 * k:4 * k + 4, 4 * k:4 * k + 4] += image_blocks[k]
+        pixel_step = np.einsum("pij,pj->pi", pixel_inverse, pixel_grad)
+        rhs = image_grad - np.einsum("pki,pk->ki", by_image, np.einsum("pkj,pj->pk", by_pixel, pixel_step))
+        image_step = np.linalg.lstsq(reduced, rhs.reshape(-1), rcond=1e-10)[0].reshape(images, 4)
+        back = np.einsum("pkj,pk->pj", by_pixel, np.einsum("pki,ki->pk", by_image, image_step))
+        trial_b = b + np.einsum("pij,pj->pi", pixel_inverse, pixel_grad - back)
+        trial_ambient, trial_lights = ambient + image_step[:, 0], lights + image_step[:, 1:].T
+        trial_cost, trial_residual = _tied_cost(intensity, used, lit, trial_b, trial_ambient, trial_lights)
+        if trial_cost < cost:
+            b, ambient, lights, cost, residual = trial_b, trial_ambient, trial_lights, trial_cost, trial_residual
+            damping = max(damping / 3, 1e-9)
+        else:
+            damping *= 10
+    return b, ambient, lights
+
+
 def _classify(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, ambient: np.ndarray, lights: np.ndarray,
               spread: float, floor: float) -> tuple[np.ndarray, np.ndarray]:
     """(kept [P, K]: lit values the tied model explains, shadow: values it puts in shadow); values brighter than
@@ -125,13 +182,14 @@ def _classify(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, ambien
 
 
 def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarray, *, iterations: int = 8,
-                tied_iterations: int = 8, spread: float = 2.5, floor: float = 0.02,
+                tied_iterations: int = 8, joint_rounds: int = 3, spread: float = 2.5, floor: float = 0.02,
                 max_pixels: int = 40_000) -> AmbientFit:
     """The ambient part of the images in ``matrix`` (P pixels), fitted from ``prior`` [P, 3] unit normals;
     ``rank3_fit`` [P, K] is the rank-3 factorisation's product, for the comparison. First ``iterations`` of a
     free ambient per pixel (a start: it trades against the normal's z, since the lights all face the camera),
-    then ``tied_iterations`` of the albedo-tied model, ambient = |b| x ambient_k. Lit values brighter than the
-    fit by more than ``spread`` median residuals (nor by ``floor``) are left out as highlights. Past
+    then ``tied_iterations`` of the albedo-tied model, ambient = |b| x ambient_k, alternating, and
+    ``joint_rounds`` of joint steps on it (:func:`_joint_steps`, the values reclassified after each). Lit values
+    brighter than the fit by more than ``spread`` median residuals (nor by ``floor``) are left out as highlights. Past
     ``max_pixels`` pixels, the images' coefficients are fitted on an even subsample of them, and every pixel's
     b then from those."""
     if len(matrix.intensity) > max_pixels:
@@ -140,7 +198,8 @@ def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarra
         sample = IntensityMatrix(matrix.intensity[rows], matrix.usable[rows], matrix.images,
                                  matrix.saturated_fraction, None if matrix.readable is None else matrix.readable[rows])
         found = ambient_fit(sample, prior[rows], rank3_fit[rows], iterations=iterations,
-                            tied_iterations=tied_iterations, spread=spread, floor=floor, max_pixels=max_pixels)
+                            tied_iterations=tied_iterations, joint_rounds=joint_rounds, spread=spread, floor=floor,
+                            max_pixels=max_pixels)
         return _all_pixels(matrix, prior, rank3_fit, found, spread, floor)
     intensity, images = matrix.intensity, matrix.images
     readable = (matrix.usable if matrix.readable is None else matrix.readable) & images[None]
@@ -165,6 +224,9 @@ def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarra
         ambient, b = np.clip(solved[:, 0], 0.0, None), solved[:, 1:]
     b, coefficients, lights, kept, shadow = _tied(intensity, readable, b, kept, shadow, tied_iterations, spread,
                                                   floor)
+    for _ in range(joint_rounds):
+        b, coefficients, lights = _joint_steps(intensity, kept, shadow, b, coefficients, lights)
+        kept, shadow = _classify(intensity, readable, b, coefficients, lights, spread, floor)
     return _summary(matrix, rank3_fit, b, coefficients, lights, kept, shadow)
 
 
