@@ -18,7 +18,6 @@ __all__ = ["EXTRA_MODULES", "MissingExtra", "missing_extra", "require"]
 EXTRA_MODULES: dict[str, tuple[str, str]] = {
     "mitsuba": ("render", "rendering training scenes (geoprior render)"),
     "pyamg": ("surface", "fast large surface solves (algebraic multigrid)"),
-    "threadpoolctl": ("surface", "one BLAS thread in the surface solves"),
     "timm": ("timm", "a timm ViT as the frozen geometry backbone (GeometryBranch.from_timm, the *_timm presets)"),
 }
 

@@ -81,7 +81,7 @@ def _hidden_modules() -> list[str]:
 
 def test_every_module_imports_with_the_extras_hidden() -> None:
     hidden = _hidden_modules()
-    assert {"mitsuba", "pyamg", "threadpoolctl", "pytest"} <= set(hidden)
+    assert {"mitsuba", "pyamg", "pytest"} <= set(hidden) and "threadpoolctl" not in hidden  # core since 0.2
     done = subprocess.run([sys.executable, "-c", _IMPORT_ALL, json.dumps(hidden)], capture_output=True, text=True,
                           cwd=ROOT, timeout=300, check=False)
     assert done.returncode == 0, done.stderr[-3000:]

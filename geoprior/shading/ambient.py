@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geoprior.blas import one_blas_thread
 from geoprior.shading.factor import IntensityMatrix, solve3, solve_lights
 
 __all__ = ["AmbientFit", "ambient_fit", "remove_ambient"]
@@ -124,7 +125,7 @@ def _tied_cost(intensity: np.ndarray, used: np.ndarray, lit: np.ndarray, b: np.n
 
 
 def _joint_steps(intensity: np.ndarray, kept: np.ndarray, shadow: np.ndarray, b: np.ndarray, ambient: np.ndarray,
-                 lights: np.ndarray, steps: int = 5, damping: float = 1e-4
+                 lights: np.ndarray, steps: int = 3, damping: float = 1e-4
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt steps on the tied model in all its unknowns at once: every image's (ambient_k, l_k)
     [K, 4] and every pixel's b [P, 3], the pixels eliminated by their 3 x 3 blocks (a Schur complement: a 4K x 4K
@@ -188,7 +189,7 @@ def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarra
     ``rank3_fit`` [P, K] is the rank-3 factorisation's product, for the comparison. First ``iterations`` of a
     free ambient per pixel (a start: it trades against the normal's z, since the lights all face the camera),
     then ``tied_iterations`` of the albedo-tied model, ambient = |b| x ambient_k, alternating, and
-    ``joint_rounds`` of joint steps on it (:func:`_joint_steps`, the values reclassified after each). Lit values
+    ``joint_rounds`` of joint steps on it (:func:`_joint`, the values reclassified after each). Lit values
     brighter than the fit by more than ``spread`` median residuals (nor by ``floor``) are left out as highlights. Past
     ``max_pixels`` pixels, the images' coefficients are fitted on an even subsample of them, and every pixel's
     b then from those."""
@@ -224,10 +225,39 @@ def ambient_fit(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarra
         ambient, b = np.clip(solved[:, 0], 0.0, None), solved[:, 1:]
     b, coefficients, lights, kept, shadow = _tied(intensity, readable, b, kept, shadow, tied_iterations, spread,
                                                   floor)
-    for _ in range(joint_rounds):
-        b, coefficients, lights = _joint_steps(intensity, kept, shadow, b, coefficients, lights)
-        kept, shadow = _classify(intensity, readable, b, coefficients, lights, spread, floor)
+    if joint_rounds:
+        b, coefficients, lights, kept, shadow = _joint(intensity, readable, b, coefficients, lights, kept, shadow,
+                                                       joint_rounds, spread, floor)
     return _summary(matrix, rank3_fit, b, coefficients, lights, kept, shadow)
+
+
+#: The joint steps' reduced system costs about 48 P K^2 products a step; they run on an even subsample of at most
+#: this many / K^2 pixels (at least JOINT_MIN_PIXELS): every pixel at K = 16 up to 62,500, 1,736 at K = 96.
+JOINT_BUDGET, JOINT_MIN_PIXELS = 16_000_000, 1_000
+
+
+def _joint(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, ambient: np.ndarray, lights: np.ndarray,
+           kept: np.ndarray, shadow: np.ndarray, rounds: int, spread: float, floor: float
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``rounds`` of :func:`_joint_steps` (the values reclassified after each) on an even subsample of the pixels
+    (:data:`JOINT_BUDGET`), then every pixel's b under the images' coefficients found. Returns (b, ambient [K],
+    lights [3, K], kept, shadow)."""
+    count = max(JOINT_MIN_PIXELS, JOINT_BUDGET // max(intensity.shape[1], 1) ** 2)
+    rows = np.unique(np.linspace(0, len(b) - 1, min(len(b), count)).astype(int))
+    part_b, part_kept, part_shadow = b[rows], kept[rows], shadow[rows]
+    with one_blas_thread():  # small products: a waiting second thread makes them ten times slower
+        for _ in range(rounds):
+            part_b, ambient, lights = _joint_steps(intensity[rows], part_kept, part_shadow, part_b, ambient, lights)
+            part_kept, part_shadow = _classify(intensity[rows], readable[rows], part_b, ambient, lights, spread,
+                                               floor)
+    if len(rows) == len(b):
+        return part_b, ambient, lights, part_kept, part_shadow
+    b = b.copy()
+    b[rows] = part_b
+    kept, shadow = _classify(intensity, readable, b, ambient, lights, spread, floor)
+    fixed = np.concatenate([ambient[None], lights], axis=0)
+    b, _, _, kept, shadow = _tied(intensity, readable, b, kept, shadow, 2, spread, floor, fixed=fixed)
+    return b, ambient, lights, kept, shadow
 
 
 def _all_pixels(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarray, found: AmbientFit,

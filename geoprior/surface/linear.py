@@ -8,19 +8,19 @@ counts, not on clocks, so that the same input gives the same depth on any machin
 up to 6 000 unknowns, then amg if pyamg imports, else cg. Memory of every backend is linear in the unknowns
 except direct (fill-in), which is why it is kept to small problems.
 
-Solves run with one BLAS thread (threadpoolctl, when installed): the vector operations of CG are memory-bound, and
-a second BLAS thread that has to wait for a busy core made a 128 x 128 solve ten times slower.
+Solves run with one BLAS thread (:func:`geoprior.blas.one_blas_thread`): the vector operations of CG are
+memory-bound, and a second BLAS thread that has to wait for a busy core made a 128 x 128 solve ten times slower.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
 
+from geoprior.blas import one_blas_thread
 from geoprior.extras import require
 
 __all__ = ["AMG_SETUP_ITERATIONS", "ConvergenceError", "SparseSolver", "conjugate_gradients"]
@@ -46,15 +46,6 @@ def _have_pyamg() -> bool:
     except ImportError:
         return False
     return True
-
-
-def _one_blas_thread():
-    """Context limiting BLAS to one thread (a no-op without threadpoolctl)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def conjugate_gradients(matrix, rhs: np.ndarray, x0: np.ndarray | None, rtol: float, maxiter: int,
@@ -129,7 +120,7 @@ class SparseSolver:
               ) -> tuple[np.ndarray, int]:
         """(solution [N], iterations: 1 for direct). ``matrix`` [N, N] CSR, may change between calls; ``rtol``
         overrides the iterative backends' tolerance for this solve."""
-        with _one_blas_thread():
+        with one_blas_thread():
             return self._solve(matrix, rhs, x0, self.rtol if rtol is None else float(rtol))
 
     def _solve(self, matrix, rhs: np.ndarray, x0: np.ndarray | None, rtol: float) -> tuple[np.ndarray, int]:
