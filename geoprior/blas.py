@@ -1,8 +1,9 @@
 """BLAS threads: one thread for the solvers' small dense products.
 
-Bottom layer. OpenBLAS parallelises products as small as 64 x 64 x 15,000; where a core is busy (torch's own
-threads after the network, another process) its threads wait on each other and such a product runs ten or more
-times slower than on one thread (``docs/performance.md``). The shading stage's joint steps and the surface solves
+Bottom layer. OpenBLAS parallelises small products; where a core is busy (torch's own threads after the network,
+another process) its threads wait on each other: the shading stage's joint steps made ``tests/test_eval_capture.py``
+take 236 s instead of 62 s (``docs/demo_model.md``), and a 128 x 128 least-squares solve ran ten times slower
+(``docs/performance.md``). The shading stage's joint steps and the surface solves
 run inside :func:`one_blas_thread`.
 """
 

@@ -21,7 +21,7 @@ def _exact_values(seed: int, lights: int):
     return albedo[:, None] * ambient[None] + np.clip(b @ scene.light_dirs.T, 0, None), b, ambient
 
 
-# at K = 96 the joint steps run on 1,000 of the 2,380 pixels (ambient.JOINT_BUDGET) and every b follows
+# at K = 96 the joint steps run on 1,736 of the 1,960 pixels (ambient.JOINT_BUDGET) and every b follows
 @pytest.mark.parametrize(("seed", "lights"), [(0, 16), (1, 16), (0, 96)])
 def test_joint_steps_find_the_ambient_part_the_alternation_stops_short_of(seed, lights):
     values, b, ambient = _exact_values(seed, lights)

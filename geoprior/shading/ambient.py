@@ -247,7 +247,11 @@ def _joint(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, ambient: 
     part_b, part_kept, part_shadow = b[rows], kept[rows], shadow[rows]
     with one_blas_thread():  # small products: a waiting second thread makes them ten times slower
         for _ in range(rounds):
-            part_b, ambient, lights = _joint_steps(intensity[rows], part_kept, part_shadow, part_b, ambient, lights)
+            try:
+                part_b, ambient, lights = _joint_steps(intensity[rows], part_kept, part_shadow, part_b, ambient,
+                                                       lights)
+            except np.linalg.LinAlgError:  # a singular system: the alternation's (or the last round's) fit stands
+                break
             part_kept, part_shadow = _classify(intensity[rows], readable[rows], part_b, ambient, lights, spread,
                                                floor)
     if len(rows) == len(b):

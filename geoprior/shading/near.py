@@ -1,9 +1,10 @@
-"""Near lights: whether an image's light changes strength or direction across the object (detection only).
+"""Near lights: whether an image's light changes strength or direction across the object, and a lamp per image.
 
 The stage fits one distant light per image. A lamp close to the object lights its parts from different
 directions and with different strengths (the inverse square of the distance). With the normals fixed, each
 image's light is refitted on each quarter of the object (split at the fitted pixels' median x and y); a distant
-light gives the same vector in every quarter, up to the fit's noise, a near one does not. Recorded, not corrected.
+light gives the same vector in every quarter, up to the fit's noise, a near one does not. Where it is near,
+:func:`refine_near_lights` refits each image's light as a lamp (position and strength, inverse square).
 """
 
 from __future__ import annotations
@@ -139,19 +140,24 @@ def refine_near_lights(intensity: np.ndarray, b: np.ndarray, lights: np.ndarray,
     if usable.sum() < 3:  # too few lamps to fix a pseudo-normal: nothing refitted
         return NearLights(b, np.full((len(lamps), 3), np.nan), np.full(len(lamps), np.nan), before, before, 0)
     sample = np.linspace(0, len(points) - 1, min(len(points), max_pixels)).astype(int)  # an even subsample
-    residual, done = before, 0
+    values, w = intensity[:, usable], weights[:, usable]  # [P, K'], fixed through the rounds
+    sample_values, sample_weights, sample_points = values[sample], w[sample], points[sample]
+    enough = (w > 0).sum(axis=1) >= 3  # pixels whose b the lamps fix; the others get NaN (not refitted)
+    residual, done, best = before, 0, (b, lamps.copy())
     for done in range(1, iterations + 1):
-        lamps[usable] = _lamp_steps(intensity[sample][:, usable], weights[sample][:, usable], b[sample],
-                                    points[sample], lamps[usable], 0.1 * radius)
+        lamps[usable] = _lamp_steps(sample_values, sample_weights, b[sample], sample_points, lamps[usable],
+                                    0.1 * radius)
         field = point_light_field(lamps[usable, :3], lamps[usable, 3], points)  # [P, K', 3]
-        w = weights[:, usable]
         gram = np.einsum("pk,pki,pkj->pij", w, field, field)
-        b = solve3(gram, np.einsum("pk,pk,pki->pi", w, intensity[:, usable], field))
-        model = np.einsum("pi,pki->pk", b, field)
-        new = float(np.sum(w * (intensity[:, usable] - model) ** 2)) / total
+        b = solve3(gram, np.einsum("pk,pk,pki->pi", w, values, field))
+        new = float(np.sum(w * (values - np.einsum("pi,pki->pk", b, field)) ** 2)) / total
+        if new < residual:
+            best = (b, lamps.copy())
         if residual - new < tol * residual:
-            residual = new
+            residual = min(residual, new)
             break
         residual = new
+    b, lamps = best
+    b = np.where(enough[:, None], b, np.nan)
     positions_out = lamps[:, :3] + np.array([centre[0], centre[1], 0.0])
     return NearLights(b, positions_out, lamps[:, 3], before, residual, done)

@@ -129,8 +129,11 @@ def _near_corrected(matrix: IntensityMatrix, best: _Resolved, valid: np.ndarray)
     rows, used = best.fitted, best.fit.images
     image_rows, columns = np.nonzero(valid)
     positions = np.stack([columns, -image_rows], axis=1)[rows].astype(np.float64)
-    near = refine_near_lights(matrix.intensity[rows][:, used], best.b[rows], best.lights[:, used],
-                              best.fit.inliers[rows][:, used], positions)
+    try:
+        near = refine_near_lights(matrix.intensity[rows][:, used], best.b[rows], best.lights[:, used],
+                                  best.fit.inliers[rows][:, used], positions)
+    except np.linalg.LinAlgError as err:  # a singular lamp fit: the distant one stands
+        return replace(best, stats={**best.stats, "near_correction": {"applied": False, "reason": str(err)}})
     applied = near.residual_after < near.residual_before
     lamps: list[list[float] | None] = [None] * len(used)  # per image, in pixels; None where it was not fitted
     for index, position in zip(np.flatnonzero(used), near.positions):
@@ -290,8 +293,6 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         matrix = remove_ambient(matrix, ambient, dark=dark)
         fit = factorise(matrix, target[valid])
     best = _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)
-    if best.b is not None and best.stats.get("near_light"):
-        best = _near_corrected(matrix, best, valid)
     if chosen == 4 and best.b is not None:  # the residual of ambient + direct against the images themselves
         rows, used = best.fitted, best.fit.images
         direct = np.clip(best.b[rows] @ best.lights[:, used], 0, None)
@@ -299,6 +300,8 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         best.stats.update(lambertian_residual_direct=best.stats["lambertian_residual"],
                           lambertian_residual=left / max(float(np.abs(original.intensity[rows][:, used]).sum()),
                                                          1e-12))
+    if best.b is not None and best.stats.get("near_light"):  # after the statistics the decision reads (distant fit)
+        best = _near_corrected(matrix, best, valid)
     stats = {**best.stats, "rank": chosen, "rank_reason": rank_reason, "ambient_photo": off is not None,
              "ambient_share": [float(v) for v in ambient.share] if ambient is not None else None,
              "ambient_explained_gain": ambient.explained_gain if ambient is not None else None}

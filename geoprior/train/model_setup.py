@@ -81,7 +81,11 @@ def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> 
     obj = read_weights_file(path)
     kind = identify_weights(obj)
     if kind.name == "moge":
-        _init_from_moge(model, kind.key_filter(obj), path)
+        try:
+            backbone = kind.key_filter(obj)
+        except CheckpointError as err:  # the filter knows the tensors, not the file: name it
+            raise CheckpointError(f"{path}: {err}") from err
+        _init_from_moge(model, backbone, path)
     elif kind.name == "training":
         load_strict(model, kind.key_filter(obj), source=f"{path} (a checkpoint without frozen weights cannot "
                                                         "initialise a model: use the run's model.safetensors)")
