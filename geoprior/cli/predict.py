@@ -41,6 +41,7 @@ from geoprior.predict.outputs import ObjectFiles, commit_result, shading_record,
 from geoprior.shading import MIN_IMAGES
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
 
+from .ambient_photo import ambient_file, check_ambient_files, without_ambient
 from .common import (
     add_surface_options,
     camera_from_args,
@@ -95,8 +96,7 @@ def _predict_settings(args: argparse.Namespace, predictor: Predictor, source: di
             "scalable": predictor.scalable, "pixel_samples": predictor.pixel_samples, "formats": sorted(args.format),
             "precision": predictor.precision.name, "surface": _surface_settings(args),
             "frame": layout_frame(args.layout, args.frame), "layout": args.layout,
-            "shading": shading_mode_of(args), **lights_setting(args.light_set), **source,
-            **({"ambient": file_identity(args.ambient)} if args.ambient is not None else {})}
+            "shading": shading_mode_of(args), **lights_setting(args.light_set), **source}
 
 
 def _surface_settings(args: argparse.Namespace) -> dict[str, Any] | None:
@@ -165,6 +165,9 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
     name = _object_name(folder)
     dest = out / name
     settings = _predict_settings(args, predictor, source)
+    ambient_path = ambient_file(args.ambient, folder, name) if args.ambient is not None else None
+    if ambient_path is not None:  # only when given, so earlier results still resume
+        settings["ambient"] = file_identity(ambient_path)
     if args.layout == "rnb-neus2":
         settings["view"] = view  # its files' names: another view order is another result
     if args.layout == "bini":
@@ -182,10 +185,11 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
             return done, True
         # ours, with a file missing (a run stopped half-way): redo it
     obj = read_object(folder) if pose is None else read_image_files(pose.images, pose.pose_id)
+    obj = without_ambient(obj, ambient_path) if ambient_path is not None else obj
     capture = check_object(obj, select_images(obj.num_images, args.max_images, args.seed))  # before the network
     for finding in capture.findings:
         _logger.warning("%s: capture: %s", name, finding.line())
-    ambient = read_image(args.ambient, allow_black=True).pixels if args.ambient is not None else None  # light off
+    ambient = read_image(ambient_path, allow_black=True).pixels if ambient_path is not None else None  # light off
     result = run_object(obj, "geounips", predictor=predictor, k=args.max_images, seed=args.seed,
                         protocol=args.protocol, shading=shading_mode_of(args), lights=args.light_set,
                         ambient_photo=ambient)
@@ -368,6 +372,8 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         objects = _view_order(objects, args.views)
     layout = LAYOUTS[args.layout]
     check_object_names([_object_name(f) for f in objects], layout.shared_folders, layout.name_suffixes)
+    if args.ambient is not None:  # every object's light-off photograph, before anything runs
+        check_ambient_files(args.ambient, objects, [_object_name(f) for f in objects])
     views = view_names(objects, args.layout)
     _check_surface_options(args)
     cameras = _check_cameras(args.cameras, Path(args.output), args.layout, len(objects))
@@ -442,9 +448,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lights_option(p)
     p.add_argument("--refine-shading", action="store_true",
                    help="the same as --shading on (kept for older scripts)")
-    p.add_argument("--ambient", type=Path, default=None, metavar="FILE",
+    p.add_argument("--ambient", default=None, metavar="FILE",
                    help="a photograph of the scene with the moving light off (same camera and exposure): subtracted "
-                        "from every image before the shading stage; recorded in result.json")
+                        "from every image before the shading stage; recorded in result.json. One per object with "
+                        "{object} (its name) or {folder} (its folder), e.g. '{folder}/dark.png'; a file the object's "
+                        "reader took as an image is left out of its images")
     p.add_argument("--frame", choices=("diligent", "opengl", "opencv"), default=None,
                    help="camera frame of the normals and meshes written (default: the layout's; diligent = opengl: "
                         "x right, y up, z toward the camera; opencv: x right, y down, z forward)")
