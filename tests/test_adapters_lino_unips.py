@@ -151,6 +151,24 @@ def test_lino_pth_layouts_load_strictly(net, branch, tmp_path):
                        net.regressor.prediction_normal.out_layer.weight)
 
 
+def test_a_lino_pth_is_named_as_such_by_geoprior_and_not_loaded_as_geounips(net, tmp_path):
+    """LINO-UniPS shares GeoUniPS's decoder names (glc_upsample, regressor, img_embedding): its image_encoder.*
+    tells it apart, in every layout, and GeoUniPS.from_pretrained names the loader to use."""
+    from geoprior.checkpoint import read_weights_file
+    from geoprior.models import GeoUniPS
+    from geoprior.models.sidecar import identify_weights
+
+    sd = _lino_pth(net)
+    lightning = {"state_dict": {**sd, "test_mae.mean_value": torch.zeros(())}}
+    for name, obj in (("plain.pth", sd), ("lightning.ckpt", lightning),
+                      ("parallel.pth", {f"module.{k}": v for k, v in sd.items()})):
+        torch.save(obj, tmp_path / name)
+        assert identify_weights(read_weights_file(tmp_path / name)).name == "lino-unips", name
+        with pytest.raises(CheckpointError, match=f"{name}: this is a LINO-UniPS checkpoint, not a GeoUniPS "
+                                                  "checkpoint; .*load_lino_unips"):
+            GeoUniPS.from_pretrained(tmp_path / name)
+
+
 def test_lino_pth_key_problems_are_named(net, branch):
     sd = _lino_pth(net)
     fresh = graft(LinoUniPSStandIn(pixel_samples=16, patch_size=PATCH), branch, geometry_resolution=GEO,

@@ -34,6 +34,22 @@ def test_filter_strips_data_parallel_prefix():
         filter_sdm_unips({"aggregator.camera_token": torch.zeros(1)})
 
 
+def test_an_sdm_unips_checkpoint_is_named_as_such_by_geoprior_and_not_loaded_as_geounips(tmp_path):
+    """SDM-UniPS's nml.pytmodel (DataParallel keys, builder.py) shares GeoUniPS's decoder names: its image_encoder.*
+    tells it apart, and GeoUniPS.from_pretrained names the loader to use."""
+    from geoprior.checkpoint import read_weights_file
+    from geoprior.models import GeoUniPS
+    from geoprior.models.sidecar import identify_weights
+
+    with torch.device("meta"):
+        keys = list(SDMUniPSNet().state_dict())
+    torch.save({f"module.{k}": torch.zeros(1) for k in keys}, tmp_path / "nml.pytmodel")
+    assert identify_weights(read_weights_file(tmp_path / "nml.pytmodel")).name == "sdm-unips"
+    with pytest.raises(CheckpointError, match="nml.pytmodel: this is an SDM-UniPS checkpoint, not a GeoUniPS "
+                                              "checkpoint; .*load_sdm_unips"):
+        GeoUniPS.from_pretrained(tmp_path / "nml.pytmodel")
+
+
 @pytest.fixture(scope="module")
 def net() -> SDMUniPSNet:
     torch.manual_seed(0)

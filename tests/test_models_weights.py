@@ -60,6 +60,20 @@ def test_the_kind_of_a_weights_file_is_recognised_in_one_place(micro, tmp_path: 
         GeoUniPS.from_pretrained(tmp_path / "other.pt")
 
 
+def test_known_weights_of_another_network_are_refused_before_any_download(monkeypatch: pytest.MonkeyPatch) -> None:
+    """GeoUniPS.from_pretrained("lino-unips"): a known entry that is no GeoUniPS model is refused with its loader
+    named before the Hub is asked for the file (gigabytes for nothing)."""
+    from geoprior import hub
+
+    asked: list[tuple] = []
+    monkeypatch.setattr(hub, "_download", lambda *args: asked.append(args) or (_ for _ in ()).throw(
+        AssertionError(f"downloaded {args}")))
+    for name in ("lino-unips", "houyuanchen/lino", "vggt-1b"):
+        with pytest.raises(CheckpointError, match=f"{name}: known weights .* are not a GeoUniPS model"):
+            GeoUniPS.from_pretrained(name)
+    assert asked == []
+
+
 def test_a_file_that_names_its_preset_is_checked_against_that_preset_alone(micro, tmp_path: Path,
                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     checked: list[list[str] | None] = []

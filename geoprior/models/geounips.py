@@ -1,6 +1,7 @@
 """GeoUniPS: geometry + light branches -> global lighting context -> pixel decoder -> normals."""
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
@@ -360,12 +361,17 @@ def read_pretrained(name_or_path: str | Path, config: str | GeoUniPSConfig = "au
     (:func:`geoprior.hub.locate_weights`), its tensors, its preset and its settings, nothing built or loaded.
     ``from_pretrained`` loads what this returns; ``geoprior convert`` writes it and ``train --init`` copies it into a
     model it already has. ``config``: as :meth:`GeoUniPS.from_pretrained`."""
-    from ..hub import locate_weights
+    from ..hub import known_weights, locate_weights
 
+    def refuse_another_network(label: object, known: KnownWeights | None) -> None:
+        if known is not None and known.preset is None:
+            raise CheckpointError(f"{label}: known weights {known.name!r} are not a GeoUniPS model "
+                                  f"({known.description}); load them with {known.loader}")
+
+    text = os.fspath(name_or_path)
+    refuse_another_network(text, None if Path(text).expanduser().exists() else known_weights(text))  # no download
     path, known = locate_weights(name_or_path, filename=filename, revision=revision, sha256=sha256)
-    if known is not None and known.preset is None:
-        raise CheckpointError(f"{path}: known weights {known.name!r} are not a GeoUniPS model "
-                              f"({known.description}); load them with {known.loader}")
+    refuse_another_network(path, known)  # a Hub spec of a known file ('org/name/file')
     sd = read_geounips_state_dict(path, key_filter=known.load_key_filter() if known else None)
     settings = read_sidecar(path)
     if known is not None and config == "auto":

@@ -160,6 +160,12 @@ def _tensor_keys(obj: object) -> set[str]:
         return set()
 
 
+def _has_prefixes(obj: object, *prefixes: str | tuple[str, ...]) -> bool:
+    """Each of ``prefixes`` (a prefix, or a tuple of alternatives) starts some tensor key of ``obj``."""
+    keys = _tensor_keys(obj)
+    return all(any(k.startswith(prefix) for k in keys) for prefix in prefixes)
+
+
 def _holds(obj: object, key: str, value: object = None) -> bool:
     """``obj`` is a dict whose ``"model"`` is a dict and whose ``key`` is there (and equals ``value``, if given)."""
     return (isinstance(obj, Mapping) and isinstance(obj.get("model"), Mapping) and key in obj
@@ -179,8 +185,17 @@ WEIGHTS_KINDS: tuple[WeightsKind, ...] = (
     WeightsKind("moge", "a MoGe model.pt (a DINOv2 geometry backbone)",
                 "initialise a *_moge preset's geometry backbone from it with geoprior train --init",
                 lambda obj: _holds(obj, "model_config"), _moge_backbone),
+    # the other universal-PS networks share GeoUniPS's decoder names (glc_upsample, regressor): their encoder
+    # (image_encoder.*, spec/baselines.md) tells them apart, and LINO-UniPS's pixel embedding tells it from SDM-UniPS
+    WeightsKind("lino-unips", "a LINO-UniPS checkpoint", "load it into LiNo_UniPS (plain or grafted) with "
+                "geoprior_adapters.lino_unips.load_lino_unips",
+                lambda obj: _has_prefixes(obj, "image_encoder.", "img_embedding."), lambda obj: state_dict_of(obj)),
+    WeightsKind("sdm-unips", "an SDM-UniPS checkpoint", "load it into SDM-UniPS's Net (plain or grafted) with "
+                "geoprior_adapters.sdm_unips.load_sdm_unips",
+                lambda obj: _has_prefixes(obj, "image_encoder.", "glc_upsample."), lambda obj: state_dict_of(obj)),
     WeightsKind("geounips", "a GeoUniPS checkpoint", "load it with GeoUniPS.from_pretrained",
-                lambda obj: any(k.startswith(("glc_upsample.", "regressor.")) for k in _tensor_keys(obj)),
+                lambda obj: _has_prefixes(obj, ("glc_upsample.", "regressor."),
+                                          ("photometric_extractor.", "geometric_extractor.")),
                 lambda obj: filter_geounips_official(state_dict_of(obj))),
     WeightsKind("vggt-1b", "a VGGT-1B checkpoint (geometry prior only)", "load it with GeometryBranch.from_vggt",
                 lambda obj: "aggregator.camera_token" in _tensor_keys(obj),

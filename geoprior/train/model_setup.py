@@ -91,7 +91,7 @@ def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> 
                                                         "initialise a model: use the run's model.safetensors)")
         _logger.info("initialised from training checkpoint %s (step %d)", path, obj["step"])  # type: ignore[index]
     elif isinstance(getattr(model.geometry, "backbone", None), TimmBackbone) and not projector \
-            and kind.name != "geounips":
+            and kind.name in ("vggt-1b", "other"):  # a DINOv2, VGGT-1B or timm file
         model.geometry.backbone.load_weights(state_dict_of(obj, source=str(path)), source=str(path))
         _logger.info("timm geometry backbone initialised from %s", path)
     elif kind.name == "vggt-1b":
@@ -105,6 +105,7 @@ def load_init(model: GeoUniPS, path: str | Path, *, projector: bool = False) -> 
         raise CheckpointError(f"{path}: init_projector needs a geometry-task backbone.safetensors "
                               "(geoprior train --task geometry), not a whole model")
     else:  # a whole GeoUniPS, read as from_pretrained reads it (which names another kind of file)
+        del obj  # read again there: one copy of a 5 GB file in memory at a time, not two
         load_strict(model, read_pretrained(path, model.config).state_dict, source=str(path))
         _logger.info("initialised from %s", path)
 
