@@ -188,8 +188,9 @@ def test_a_known_name_loads_with_its_entry_preset_and_filter_not_by_matching_sha
     def no_matching(*args, **kwargs):
         raise AssertionError("a known file's preset was matched against the presets")
 
-    for matcher in ("infer_preset", "match_presets"):
-        monkeypatch.setattr(geounips, matcher, no_matching)
+    matcher = geounips.match_presets
+    for name in ("infer_preset", "match_presets"):
+        monkeypatch.setattr(geounips, name, no_matching)
     loaded = GeoUniPS.from_pretrained("geounips")
     assert loaded.preset == "micro" and filtered == [len(model.state_dict())]
     state, expected = loaded.state_dict(), model.state_dict()
@@ -207,8 +208,32 @@ def test_a_known_name_loads_with_its_entry_preset_and_filter_not_by_matching_sha
     model, source = load_model("geounips")
     assert source["preset"] == "micro" and source["checkpoint"] == str(path) and model.pretrained_path == path
     filtered.clear()
+    asked: list = []  # convert builds nothing: it checks the file against the entry's preset alone, no other
+    monkeypatch.setattr(geounips, "match_presets",
+                        lambda sd, presets=None: asked.append(presets) or matcher(sd, presets))
     assert main(["convert", "geounips", str(tmp_path / "paper.safetensors")]) == 0 and len(filtered) == 1
+    assert asked == [["micro"]]
     assert json.loads(safetensors_metadata(tmp_path / "paper.safetensors")["geoprior"]) == {"preset": "micro"}
+
+
+def test_convert_checks_a_known_file_against_its_entry_preset_before_writing(cache, tmp_path, monkeypatch, capsys):
+    """convert builds nothing, so a known name's preset (taken from the entry, not matched) is checked against the
+    file's shapes there: a file that is not the entry's architecture fails naming the preset, and nothing is
+    written (from_pretrained's strict load is that check on its road)."""
+    from geoprior import hub
+
+    torch.manual_seed(0)
+    model = GeoUniPS.from_preset("micro").eval()
+    official = _bytes_of({"module." + k: v for k, v in model.state_dict().items()}, tmp_path, "ckpt.pytmodel")
+    lay_out_cache(cache, "marcotam2002/geounips", {"ckpt.pytmodel": official})
+    entries = tuple(replace(e, preset="tiny") if e.name == "geounips" else e for e in hub.KNOWN_WEIGHTS)
+    monkeypatch.setattr(hub, "KNOWN_WEIGHTS", entries)  # the entry says tiny; the file is micro
+    out = tmp_path / "converted.safetensors"
+    assert main(["convert", "geounips", str(out)]) == 1
+    assert "does not match preset 'tiny'" in capsys.readouterr().err and not out.exists()
+    entries = tuple(replace(e, preset="micro") if e.name == "geounips" else e for e in hub.KNOWN_WEIGHTS)
+    monkeypatch.setattr(hub, "KNOWN_WEIGHTS", entries)
+    assert main(["convert", "geounips", str(out)]) == 0 and out.is_file()
 
 
 def test_every_known_entry_names_a_preset_and_a_key_filter_that_exist(cache, tmp_path):

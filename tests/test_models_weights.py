@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import logging
 import shutil
 from pathlib import Path
 
@@ -165,7 +166,8 @@ def test_init_from_a_whole_model_reads_it_as_from_pretrained_does(micro, tmp_pat
         load_init(fresh, tmp_path / "resnet.pth")
 
 
-def test_a_copy_of_our_weights_without_its_sidecar_runs_as_the_original(micro, tmp_path: Path) -> None:
+def test_a_copy_of_our_weights_without_its_sidecar_runs_as_the_original(micro, tmp_path: Path,
+                                                                         caplog: pytest.LogCaptureFixture) -> None:
     """What we write carries its preset and inference settings in its header: a copy alone loads as the original,
     a sidecar that says otherwise loses to the file, and old weights that have only a sidecar still load."""
     settings = {"preset": "micro", "inference": {"max_res": 48, "tile_size": 16}, "what": "a micro model"}
@@ -178,11 +180,13 @@ def test_a_copy_of_our_weights_without_its_sidecar_runs_as_the_original(micro, t
     assert model.preset == "micro" and model.pretrained_settings == settings and _same_weights(model, micro)
     assert (model.inference_defaults.max_res, model.inference_defaults.tile_size) == (48, 16)
     assert describe_checkpoint(alone, model.pretrained_settings) == describe_checkpoint(alone) == "a micro model"
-    # a sidecar beside the copy that says otherwise on every key: the file wins on each
-    alone.with_suffix(".json").write_text(json.dumps({"preset": "tiny", "inference": {"max_res": 96},
+    # a sidecar beside the copy that says otherwise on every key: the file wins on each, and the log says so
+    alone.with_suffix(".json").write_text(json.dumps({"preset": "tiny", "inference": {"max_res": 96, "tile_size": 16},
                                                       "what": "stale notes"}))
-    model = GeoUniPS.from_pretrained(alone)
+    with caplog.at_level(logging.WARNING, logger="geoprior.models.sidecar"):
+        model = GeoUniPS.from_pretrained(alone)
     assert model.preset == "micro" and model.pretrained_settings == settings and model.inference_defaults.max_res == 48
+    assert "ours.json says otherwise on preset, what, inference.max_res: the weights' own header" in caplog.text
     # an old file: no header, its sidecar alone says how to run it
     old = save_safetensors(micro, tmp_path / "old.safetensors")
     old.with_suffix(".json").write_text(json.dumps({"preset": "micro", "inference": {"max_res": 40}}))

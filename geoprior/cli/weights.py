@@ -10,7 +10,7 @@ from geoprior.checkpoint import read_state_dict, save_safetensors
 from geoprior.errors import UsageError
 from geoprior.hub import KNOWN_WEIGHTS, cached_path, resolve_weights
 from geoprior.models import match_presets
-from geoprior.models.geounips import read_pretrained
+from geoprior.models.geounips import infer_preset, read_pretrained
 from geoprior.models.sidecar import closest_preset, problem_summary, read_geounips_state_dict, settings_metadata
 
 __all__ = ["register"]
@@ -24,6 +24,8 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     if not dst.parent.is_dir():
         raise UsageError(f"{dst.parent}: output folder does not exist")
     found = read_pretrained(args.checkpoint, args.preset or "auto")  # from_pretrained's reading: preset, settings
+    if found.known is not None and args.preset is None:  # the entry's preset, unchecked (from_pretrained's build
+        infer_preset(found.state_dict, preset=found.preset, source=str(found.path))  # checks): nothing built here
     # how to run the weights travels inside the new file, so a copy of it keeps it
     save_safetensors(found.state_dict, dst, metadata=settings_metadata({**found.settings, "preset": found.preset}))
     print(f"{found.path} -> {dst}: {len(found.state_dict)} tensors, preset {found.preset}")

@@ -80,8 +80,8 @@ def settings_metadata(settings: Mapping[str, Any]) -> dict[str, str]:
 
 def read_sidecar(checkpoint: str | Path | None) -> dict[str, Any]:
     """What a checkpoint says about itself: the settings stored in its safetensors header (:data:`SETTINGS_KEY`)
-    over those of the JSON sidecar ``<stem>.json`` beside it (the file wins where both speak; a copy of the file
-    alone keeps them); {} when neither has any. A malformed or invalid one (:func:`check_sidecar`) raises ValueError
+    over those of the JSON sidecar ``<stem>.json`` beside it (the file wins where both speak, and a warning names
+    the keys where they differ; a copy of the file alone keeps them); {} when neither has any. A malformed or invalid one (:func:`check_sidecar`) raises ValueError
     naming the file."""
     if checkpoint is None:
         return {}
@@ -95,7 +95,14 @@ def read_sidecar(checkpoint: str | Path | None) -> dict[str, Any]:
     except json.JSONDecodeError as err:
         raise ValueError(f"{where}: not JSON ({err})") from None
     inference = {**data.get("inference", {}), **embedded.get("inference", {})}
-    return {**data, **embedded, **({"inference": inference} if inference else {})}
+    merged = {**data, **embedded, **({"inference": inference} if inference else {})}
+    overruled = [key for key in sorted(set(data) & set(embedded) - {"inference"}) if data[key] != embedded[key]]
+    overruled += [f"inference.{key}" for key in sorted(data.get("inference", {}))
+                  if data["inference"][key] != inference[key]]
+    if overruled:
+        _logger.warning("%s: the sidecar %s says otherwise on %s: the weights' own header is used", checkpoint,
+                        Path(checkpoint).with_suffix(".json"), ", ".join(overruled))
+    return merged
 
 
 def _read_json_sidecar(path: Path) -> dict[str, Any]:
