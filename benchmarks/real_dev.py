@@ -6,7 +6,8 @@ squares (Woodham, given DiLiGenT's light directions and intensities, which the p
 drawn as ``geoprior predict --max-images K --seed S`` draws them (one table per seed); MAE over ``mask.png``
 against ``Normal_gt.png``. Also one timing row: the demo blob at 512², K = 16, network + stage (the issue's bound
 is 40 s). With ``--renders DIR ...`` (folders of ``geoprior render`` scenes), one row per folder instead: the
-network, the default (auto), the stage forced on, and the worst scene of auto against the network (K = 16).
+network, the default (auto; how many scenes it applied the stage on, and how many it kept the shading's detail
+on), the stage forced on, and the worst scene of auto against the network (K = 16).
 
     python benchmarks/real_dev.py [--data ../shared/real_dev/diligent_crop] [--ks 1,4,16] [--seeds 0] [--threads 2]
     python benchmarks/real_dev.py --renders DIR [DIR ...]
@@ -62,7 +63,8 @@ def _table(predictor: Predictor, data: Path, ks: list[int], seed: int) -> dict[s
             auto = run_object(obj, "geounips", predictor=predictor, k=k, seed=seed, shading="auto")
             ls = run_object(obj, "woodham", k=k, seed=seed).mae if k >= 3 else float("nan")
             refinement = auto.refinement
-            applied = "yes" if refinement is not None and refinement.applied else "no"
+            applied = "yes" if refinement is not None and refinement.applied else \
+                "detail" if refinement is not None and "detail" in refinement.statistics else "no"
             print(f"| {name} | {k} | {net.mae:.2f} | {auto.mae:.2f} | {applied} | "
                   f"{'n/a' if np.isnan(ls) else f'{ls:.2f}'} |", flush=True)
             if refinement is not None:
@@ -82,9 +84,9 @@ def _table(predictor: Predictor, data: Path, ks: list[int], seed: int) -> dict[s
 def _render_rows(predictor: Predictor, folders: list[Path]) -> None:
     """One row per folder of rendered scenes (K = 16, seed 0; MAE over the mask where the GT is valid): network,
     auto, "on", worst scene auto - network."""
-    print("| scenes | count | network (°) | default (auto) (°) | applied | `\"on\"` (°) "
+    print("| scenes | count | network (°) | default (auto) (°) | applied | detail | `\"on\"` (°) "
           "| worst scene, auto − network |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for folder in folders:
         rows = []
         for scene in sorted(folder.glob("scene_*.data")):
@@ -93,10 +95,11 @@ def _render_rows(predictor: Predictor, folders: list[Path]) -> None:
             off, auto, on = (run_object(obj, "geounips", predictor=predictor, k=16, seed=0, shading=mode)
                              for mode in ("off", "auto", "on"))
             rows.append(tuple(mean_angular_error(r.normals, obj.normal_gt, scored) for r in (off, auto, on))
-                        + (bool(auto.refinement and auto.refinement.applied),))
+                        + (bool(auto.refinement and auto.refinement.applied),
+                           bool(auto.refinement and "detail" in auto.refinement.statistics)))
         r = np.array(rows, dtype=np.float64)
         print(f"| {folder.name} | {len(r)} | {r[:, 0].mean():.2f} | {r[:, 1].mean():.2f} | {int(r[:, 3].sum())} | "
-              f"{r[:, 2].mean():.2f} | {np.max(r[:, 1] - r[:, 0]):+.2f} |", flush=True)
+              f"{int(r[:, 4].sum())} | {r[:, 2].mean():.2f} | {np.max(r[:, 1] - r[:, 0]):+.2f} |", flush=True)
 
 
 def main() -> None:

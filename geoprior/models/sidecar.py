@@ -81,8 +81,8 @@ def settings_metadata(settings: Mapping[str, Any]) -> dict[str, str]:
 def read_sidecar(checkpoint: str | Path | None) -> dict[str, Any]:
     """What a checkpoint says about itself: the settings stored in its safetensors header (:data:`SETTINGS_KEY`)
     over those of the JSON sidecar ``<stem>.json`` beside it (the file wins where both speak, and a warning names
-    the keys where they differ; a copy of the file alone keeps them); {} when neither has any. A malformed or invalid one (:func:`check_sidecar`) raises ValueError
-    naming the file."""
+    the keys where they differ; a copy of the file alone keeps them); {} when neither has any. A malformed or
+    invalid one (:func:`check_sidecar`) raises ValueError naming the file."""
     if checkpoint is None:
         return {}
     data = _read_json_sidecar(Path(checkpoint).with_suffix(".json"))

@@ -10,18 +10,30 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from geoprior.io.images import RGB2GRAY_WEIGHTS
 
-__all__ = ["Factorisation", "IntensityMatrix", "factorise", "intensity_matrix", "solve3", "solve_lights",
-           "solve_normals", "unit"]
+__all__ = ["Factorisation", "IntensityMatrix", "factorise", "intensity_matrix", "masked_blur", "solve3",
+           "solve_lights", "solve_normals", "unit"]
 
 
 def unit(x: np.ndarray) -> np.ndarray:
     """Rows of ``x`` [..., 3] scaled to unit length (zero rows stay zero)."""
     norm = np.linalg.norm(x, axis=-1, keepdims=True)
     return np.divide(x, norm, out=np.zeros_like(x), where=norm > 0)
+
+
+def masked_blur(e: np.ndarray, where: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing (``sigma`` px, truncated at 2 sigma) of e [H, W, C] over the pixels ``where`` [H, W] bool
+    only (0 where no such pixel is near); a linear map, so it commutes with a 3 x 3 frame."""
+    if sigma <= 0:
+        return e
+    size = int(2 * np.ceil(2 * sigma) + 1)
+    weight = cv2.GaussianBlur(where.astype(np.float64), (size, size), sigma)
+    blurred = cv2.GaussianBlur(e * where[..., None], (size, size), sigma)
+    return np.divide(blurred, weight[..., None], out=np.zeros_like(e), where=weight[..., None] > 1e-6)
 
 
 @dataclass(frozen=True)

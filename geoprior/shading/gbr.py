@@ -17,10 +17,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
-from geoprior.shading.factor import unit
+from geoprior.shading.factor import masked_blur, unit
 
 __all__ = ["GBR_DEPTH_SCALES", "Integrability", "apply_gbr", "gbr_from_prior", "gbr_matrix", "highlight_gbr",
            "integrable_frame"]
@@ -53,21 +52,11 @@ def _constraint_rows(e: np.ndarray, fitted: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cross(here, e_y), -np.cross(here, e_x)], axis=1)
 
 
-def _smoothed(e: np.ndarray, fitted: np.ndarray, sigma: float) -> np.ndarray:
-    """Masked Gaussian smoothing of e [H, W, 3] over ``fitted`` (a linear map: it commutes with the frame)."""
-    if sigma <= 0:
-        return e
-    size = int(2 * np.ceil(2 * sigma) + 1)
-    weight = cv2.GaussianBlur(fitted.astype(np.float64), (size, size), sigma)
-    blurred = cv2.GaussianBlur(e * fitted[..., None], (size, size), sigma)
-    return np.divide(blurred, weight[..., None], out=np.zeros_like(e), where=weight[..., None] > 1e-6)
-
-
 def integrable_frame(e: np.ndarray, fitted: np.ndarray, *, iterations: int = 4, sigma: float = 3.0) -> Integrability:
     """The frame that makes pseudo-normals e [H, W, 3] (unit or albedo-scaled) integrable, from the pixels
     ``fitted`` [H, W] bool, smoothed by ``sigma`` pixels against noise. Robust: rows are reweighted (Cauchy) so
     depth edges and noise weigh little."""
-    rows = _constraint_rows(_smoothed(unit(e), fitted, sigma), fitted)
+    rows = _constraint_rows(masked_blur(unit(e), fitted, sigma), fitted)
     if len(rows) < 12:
         return Integrability(None, 0.0, 1.0, len(rows))
     norms = np.linalg.norm(rows, axis=1)

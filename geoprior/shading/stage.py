@@ -16,6 +16,7 @@ import numpy as np
 
 from geoprior.shading.ambient import AmbientFit, ambient_fit, remove_ambient
 from geoprior.shading.decide import Decision, decide, lambertian_residual, light_statistics
+from geoprior.shading.detail import detail_allowed, detail_on_prior
 from geoprior.shading.factor import Factorisation, IntensityMatrix, factorise, intensity_matrix, unit
 from geoprior.shading.frame import PLANE_SHARE, Plane, frame_scores, plane_gbr, support_plane
 from geoprior.shading.gbr import gbr_from_prior, gbr_matrix, highlight_gbr, integrable_frame
@@ -249,19 +250,20 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     """Uncalibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
 
-    mode "on" applies whatever is fitted; "auto" applies it only when :func:`geoprior.shading.decide.decide`
-    finds the images explained by distant lights. Input the stage cannot use (fewer than :data:`MIN_IMAGES`
-    images, too few lit unsaturated values, fewer than :data:`MIN_PIXELS` pixels) returns the prior with the
-    reason; ValueError only for inconsistent shapes or an unknown mode. dark: values below this share of their
-    image's 99th percentile count as shadow. depth_scale "highlights": the highlights set the whole GBR map when
-    they agree with it within ``max_highlight_error_deg``, else the diffuse maxima set the depth scale; "prior":
-    the prior's GBR is kept. rank 3: one distant light per image; 4: plus an ambient light (albedo x ambient_k
-    added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4 when the ambient part is at
-    least :data:`AMBIENT_SHARE` of the images
-    (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"`` [K], ``"ambient"`` [K] in the lights' units).
-    ambient_photo [H, W, 3] / [H, W]: a photograph with the moving light off, subtracted from every image first
-    (same type and scale; where it or an image is clipped the value is left out); rank "auto" then still checks
-    what ambient is left.
+    mode "on" applies whatever is fitted; "auto" applies it only when :func:`geoprior.shading.decide.decide` finds
+    the images explained by distant lights, and otherwise, when the fit is sound but its frame unsure
+    (:func:`geoprior.shading.detail.detail_allowed`), keeps the prior's low frequencies with the fit's detail
+    (``statistics["detail"]``; not applied: no albedo, no lights). Input the stage cannot use (fewer than
+    :data:`MIN_IMAGES` images, too few lit unsaturated values, fewer than :data:`MIN_PIXELS` pixels) returns the
+    prior with the reason; ValueError only for inconsistent shapes or an unknown mode. dark: values below this share
+    of their image's 99th percentile count as shadow. depth_scale "highlights": the highlights set the whole GBR map
+    when they agree with it within ``max_highlight_error_deg``, else the diffuse maxima set the depth scale;
+    "prior": the prior's GBR is kept. rank 3: one distant light per image; 4: plus an ambient light (albedo x
+    ambient_k added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4 when the ambient part is
+    at least :data:`AMBIENT_SHARE` of the images (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"``
+    [K], ``"ambient"`` [K] in the lights' units). ambient_photo [H, W, 3] / [H, W]: a photograph with the moving
+    light off, subtracted from every image first (same type and scale; where it or an image is clipped the value is
+    left out); rank "auto" then still checks what ambient is left.
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
     prior = np.asarray(prior, dtype=np.float64)
@@ -310,10 +312,15 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     fit, b, lights, normals, fitted, fitted_map = (best.fit, best.b, best.lights, best.normals, best.fitted,
                                                    best.fitted_map)
     decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
-    if not decision.apply:
-        return keep(decision.reason, stats, fitted_map)
     out = np.zeros((height, width, 3), np.float32)
     out[valid] = normals
+    if not decision.apply and detail_allowed(stats):  # a sound fit in an unsure frame: its detail on the network's
+        detailed, sigma = detail_on_prior(target, out, valid)
+        stats["detail"] = {"applied": True, "sigma_px": sigma}
+        return UncalibratedResult(detailed, valid, None, lights_none, fitted_map, False,
+                                  f"{decision.reason}; with the shading's detail (finer than {sigma:.1f} px)", stats)
+    if not decision.apply:
+        return keep(decision.reason, stats, fitted_map)
     albedo = np.zeros((height, width, 3), np.float32)
     ambient_light = np.zeros(num)
     if chosen == 4 and ambient is not None:  # the ambient part in the lights' units: albedo |b| x ambient_light
