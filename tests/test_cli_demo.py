@@ -51,3 +51,39 @@ def test_demo_writes_pictures_and_results(tmp_path):
                  "geounips_shading_normal.png", "geounips_shading_error30.png"):
         assert cv2.imread(str(out / name)) is not None, name
     assert main(["demo", "-o", str(out), "--size", "48"]) == 1  # refuses to overwrite without --overwrite
+
+
+def test_demo_real_runs_the_shipped_hand_held_capture_and_keeps_the_shading_detail(tmp_path):
+    """demo --real: the basket shipped with the package (LINO-UniPS's, MIT, its licence beside it) through the
+    default pipeline: the stage refuses its frame (gap 4.06 < 4.5 measured) but keeps its detail on the network's,
+    so the default is not the network's smooth map; the shading forced on differs again."""
+    from geoprior.captures import basket_folder
+
+    folder = basket_folder()
+    assert sorted(p.name for p in folder.iterdir()) == [f"L_{i}.png" for i in range(1, 9)]
+    licence = (folder.parent / "LICENSE.lino_basket").read_text()
+    assert "MIT License" in licence and "Copyright (c) 2025 houyuanchen111" in licence
+    assert "github.com/houyuanchen111/LINO_UniPS" in (folder.parent / "README.md").read_text()
+    import tomllib  # a wheel carries them only if pyproject's package-data names them
+
+    declared = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-data"]["geoprior.captures"]
+    shipped = {p.relative_to(folder.parent) for p in folder.parent.rglob("*") if p.is_file() and p.suffix != ".py"
+               and "__pycache__" not in p.parts}
+    assert shipped == {p.relative_to(folder.parent) for pattern in declared for p in folder.parent.glob(pattern)}
+    out = tmp_path / "real"
+    assert main(["demo", "--real", "-o", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert "LINO-UniPS" in results["capture"] and results["images"] == 8 and results["size"] == [320, 320]
+    assert results["default"]["outcome"] == "detail" and results["default"]["detail"]["sigma_px"] == 16.0
+    maps = {name: cv2.imread(str(out / f"{name}_normal.png")).astype(np.float64) / 255 * 2 - 1
+            for name in ("network", "default", "shading_on")}
+
+    def mean_angle(a, b):
+        cosine = np.sum(a * b, -1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
+        return float(np.degrees(np.arccos(np.clip(cosine, -1, 1))).mean())
+
+    assert mean_angle(maps["default"], maps["network"]) > 5 and mean_angle(maps["default"], maps["shading_on"]) > 5
+    summary = cv2.imread(str(out / "summary.png"))
+    assert summary.shape == (256 + 22, 4 * 256, 3)
+    assert main(["demo", "--real", "-o", str(out)]) == 1  # not empty: --overwrite to replace

@@ -39,7 +39,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("geoprior.config", "geoprior.precision", "geoprior.distributed", "geoprior.depth_normals"),
     ("geoprior.extras",),
     ("geoprior.frames", "geoprior.errors", "geoprior.weights", "geoprior._moved", "geoprior.registry",
-     "geoprior.blas"),
+     "geoprior.blas", "geoprior.captures"),
 ]
 #: The public face: it re-exports from every layer and nothing imports it from inside the package.
 FACE = ("geoprior", "geoprior.__main__")

@@ -6,6 +6,9 @@ GeoUniPS (the shipped demo weights, or ``--checkpoint``), with all 16 images and
 only a prior can help: least squares needs three lights), then refines GeoUniPS's K = 16 normals with the
 images' shading (:mod:`geoprior.shading.refine`, still with no light information), and writes normal maps, error maps,
 one picture (``summary.png``: a row for K = 16, a row for K = 1) plus ``results.json``.
+
+``--real``: the same pipeline on a real hand-held capture shipped with the package instead (:mod:`geoprior.captures`,
+LINO-UniPS's basket, MIT): the network alone, the default and the stage forced on; no ground truth.
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from geoprior.captures import BASKET_ATTRIBUTION, basket_folder
 from geoprior.eval import angular_error_map, mean_angular_error
 from geoprior.eval.runner import run_object
 from geoprior.io import read_object, write_error_map, write_tiled_preview
@@ -28,9 +32,10 @@ from geoprior.io.normal_maps import write_normal_png
 from geoprior.models.pretrained import default_checkpoint, load_model, read_sidecar
 from geoprior.predict import Predictor, select_images
 from geoprior.render.blob import render_blob, write_diligent
+from geoprior.shading import uncalibrated_ps
 from geoprior.shading.refine import MIN_REFINE_IMAGES, refine_with_shading
 
-__all__ = ["DEMO_KS", "describe_checkpoint", "register", "run_demo"]
+__all__ = ["DEMO_KS", "REAL_PANELS", "describe_checkpoint", "register", "run_demo", "run_real_demo"]
 
 #: Images per run shown by the demo: all 16, and a single one.
 DEMO_KS = (16, 1)
@@ -148,13 +153,66 @@ def run_demo(out: Path, *, checkpoint: Path | None = None, size: int = 128, seed
     return results
 
 
+#: The real demo's panels after the input: name (its ``<name>_normal.png``), label on the picture.
+REAL_PANELS = (("network", "GeoUniPS alone"), ("default", "default (auto)"), ("shading_on", "--shading on"))
+
+
+def run_real_demo(out: Path, *, checkpoint: Path | None = None, overwrite: bool = False, device: str = "cpu",
+                  panel: int = 256) -> dict[str, Any]:
+    """The default pipeline on the shipped real capture (:mod:`geoprior.captures`: a basket under a hand-held light
+    in a lit room, no calibration, no mask, no ground truth) into ``out``: the network alone, the default (the
+    stage on auto) and the stage forced on, as normal maps and ``summary.png``; what the stage decided and why in
+    ``results.json`` (also returned)."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out} is not empty; pass --overwrite to replace its demo files")
+    ckpt = checkpoint or default_checkpoint()
+    if ckpt is None:
+        raise FileNotFoundError("demo --real needs GeoUniPS weights: no --checkpoint and no shipped demo model")
+    obj = read_object(basket_folder())
+    model, _ = load_model(ckpt)
+    network = run_object(obj, "geounips", predictor=Predictor(model.to(device)), shading="off")
+    images = obj.images[network.indices]
+    stages = {"default": uncalibrated_ps(images, network.mask, network.normals),
+              "shading_on": uncalibrated_ps(images, network.mask, network.normals, mode="on")}
+    out.mkdir(parents=True, exist_ok=True)
+    write_tiled_preview(out / "inputs.png", images, overwrite=True)
+    normals = {"network": network.normals, **{name: stage.normals for name, stage in stages.items()}}
+    first = (np.clip(images[0], 0, 1) * 255).astype(np.uint8)
+    row = [_panel(cv2.cvtColor(first, cv2.COLOR_RGB2BGR), f"input 1 of {len(images)}", panel)]
+    for name, label in REAL_PANELS:
+        write_normal_png(out / f"{name}_normal.png", normals[name], mask=network.mask, overwrite=True)
+        row.append(_panel(_normal_bgr(normals[name], network.mask), label, panel))
+    summary = np.concatenate(row, axis=1)
+    atomic_write(out / "summary.png", lambda tmp: _imwrite(tmp, summary), overwrite=True)
+    default = stages["default"]
+    outcome = "applied" if default.applied else "detail" if "detail" in default.statistics else "network"
+    scalars = {k: v for k, v in default.statistics.items() if isinstance(v, (int, float, str, bool, type(None)))}
+    results = {"capture": BASKET_ATTRIBUTION, "images": len(images), "size": list(obj.size), "checkpoint": str(ckpt),
+               "model": describe_checkpoint(Path(ckpt), model.pretrained_settings),
+               "network_time_s": float(network.time_s),
+               "default": {"outcome": outcome, "reason": default.reason, "detail": default.statistics.get("detail"),
+                           "statistics": scalars}}
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2), overwrite=True)
+    return results
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     try:
-        results = run_demo(Path(args.out), checkpoint=args.checkpoint, size=args.size, seed=args.seed,
-                           overwrite=args.overwrite, device=args.device)
+        if args.real:
+            results = run_real_demo(Path(args.out), checkpoint=args.checkpoint, overwrite=args.overwrite,
+                                    device=args.device)
+        else:
+            results = run_demo(Path(args.out), checkpoint=args.checkpoint, size=args.size, seed=args.seed,
+                               overwrite=args.overwrite, device=args.device)
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"geoprior demo: error: {err}", file=sys.stderr)
         return 1
+    if args.real:
+        print(f"demo model: {results['model']}\n{results['capture']}\n"
+              f"default: {results['default']['outcome']} ({results['default']['reason']})\n"
+              f"wrote {args.out}/summary.png (input, GeoUniPS alone, the default, --shading on) and results.json")
+        return 0
     if "model" in results:
         print(f"demo model: {results['model']}")
     ks = results["ks"]
@@ -179,4 +237,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--real", action="store_true",
+                   help="run on the shipped real capture instead (a basket under a hand-held light in a lit room; "
+                        "LINO-UniPS's, MIT): the network alone, the default and --shading on, no ground truth")
     p.set_defaults(func=_cmd_demo)
