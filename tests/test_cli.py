@@ -310,9 +310,10 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
         maes[label] = record["mae_deg"]
         assert ("albedo.png" in record["outputs"]) is (label != "off")
         assert ("lights.json" in record["outputs"] and "lights.lp" in record["outputs"]) is (label != "off")
-    assert records["off"]["shading"] == {"mode": "off", "applied": False, "reason": "shading off"}
+    assert records["off"]["shading"] == {"mode": "off", "applied": False, "outcome": "network",
+                                         "reason": "shading off"}
     auto = records["auto"]["shading"]
-    assert auto["applied"] and auto["reason"]
+    assert auto["applied"] and auto["outcome"] == "applied" and auto["reason"]
     assert auto["statistics"]["integrability_gap"] >= auto["thresholds"]["integrability_gap"]
     albedo = cv2.imread(str(tmp_path / "auto" / "blobPNG" / "albedo.png"), cv2.IMREAD_UNCHANGED)
     assert albedo is not None and albedo.shape[:2] == (48, 48) and albedo[~read_mask_png(tmp_path / "auto")].max() == 0
@@ -354,9 +355,10 @@ def test_predict_ambient_photograph_is_subtracted_and_recorded(tmp_path: Path,
 
 def test_predict_ambient_pattern_names_one_photograph_per_object(tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    """--ambient '{folder}/dark.png': each object's own light-off photograph, in its identity; a dark frame that
-    the object's reader takes as an image (a plain image folder) is left out of its images; one object without
-    its photograph stops the run before anything is written, naming it."""
+    """--ambient '{folder}/dark{1}.png': each object's own light-off photograph (a brace that is no placeholder is
+    part of the name), in its identity; a dark frame that the object's reader would take as an image (a plain image
+    folder) is left out before it is read, even all black; one object without its photograph stops the run before
+    anything is written, naming it."""
     import shutil
 
     from geoprior.render.blob import render_blob, write_diligent
@@ -365,18 +367,18 @@ def test_predict_ambient_pattern_names_one_photograph_per_object(tmp_path: Path,
     listed = write_diligent(render_blob(size=40, num_lights=12, seed=2), root / "listed")
     plain = root / "plain"  # no filenames.txt: the plain image-folder reader takes every image file
     shutil.copytree(listed, plain, ignore=shutil.ignore_patterns("filenames.txt", "light_*.txt"))
-    for folder, level in ((listed, 5000), (plain, 9000)):
-        cv2.imwrite(str(folder / "dark.png"), np.full((40, 40, 3), level, np.uint16))
-    status, _, stderr = run_cli(capsys, "predict", root, "-o", tmp_path / "out", "--ambient", "{folder}/dark.png",
+    for folder, level in ((listed, 5000), (plain, 0)):  # the plain folder's: all black
+        cv2.imwrite(str(folder / "dark{1}.png"), np.full((40, 40, 3), level, np.uint16))
+    status, _, stderr = run_cli(capsys, "predict", root, "-o", tmp_path / "out", "--ambient", "{folder}/dark{1}.png",
                                 *FAST, "--random-weights")
     assert status == 0, stderr
     for name, folder in (("listed", listed), ("plain", plain)):
         record = json.loads((tmp_path / "out" / name / "result.json").read_text())
-        assert record["settings"]["ambient"]["path"] == str((folder / "dark.png").resolve())
+        assert record["settings"]["ambient"]["path"] == str((folder / "dark{1}.png").resolve())
         assert record["num_images"] == 12  # the plain folder's dark frame is not a 13th image
         assert record["shading"]["statistics"]["ambient_photo"]
-    (listed / "dark.png").unlink()
-    status, _, stderr = run_cli(capsys, "predict", root, "-o", tmp_path / "out2", "--ambient", "{folder}/dark.png",
+    (listed / "dark{1}.png").unlink()
+    status, _, stderr = run_cli(capsys, "predict", root, "-o", tmp_path / "out2", "--ambient", "{folder}/dark{1}.png",
                                 *FAST, "--random-weights")
     assert status == 1 and "1 of 2 object(s) have no ambient photograph: listed:" in stderr, stderr
     assert not (tmp_path / "out2").exists()

@@ -64,7 +64,7 @@ def test_demo_real_runs_the_shipped_hand_held_capture_and_keeps_the_shading_deta
     licence = (folder.parent / "LICENSE.lino_basket").read_text()
     assert "MIT License" in licence and "Copyright (c) 2025 houyuanchen111" in licence
     assert "github.com/houyuanchen111/LINO_UniPS" in (folder.parent / "README.md").read_text()
-    import tomllib  # a wheel carries them only if pyproject's package-data names them
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+; a wheel carries them only if package-data names them
 
     declared = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["tool"]["setuptools"][
         "package-data"]["geoprior.captures"]

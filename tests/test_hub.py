@@ -229,8 +229,9 @@ def test_convert_checks_a_known_file_against_its_entry_preset_before_writing(cac
     entries = tuple(replace(e, preset="tiny") if e.name == "geounips" else e for e in hub.KNOWN_WEIGHTS)
     monkeypatch.setattr(hub, "KNOWN_WEIGHTS", entries)  # the entry says tiny; the file is micro
     out = tmp_path / "converted.safetensors"
-    assert main(["convert", "geounips", str(out)]) == 1
-    assert "does not match preset 'tiny'" in capsys.readouterr().err and not out.exists()
+    for auto in ([], ["--preset", "auto"]):
+        assert main(["convert", "geounips", str(out), *auto]) == 1
+        assert "does not match preset 'tiny'" in capsys.readouterr().err and not out.exists()
     entries = tuple(replace(e, preset="micro") if e.name == "geounips" else e for e in hub.KNOWN_WEIGHTS)
     monkeypatch.setattr(hub, "KNOWN_WEIGHTS", entries)
     assert main(["convert", "geounips", str(out)]) == 0 and out.is_file()

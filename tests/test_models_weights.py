@@ -73,6 +73,9 @@ def test_known_weights_of_another_network_are_refused_before_any_download(monkey
         with pytest.raises(CheckpointError, match=f"{name}: known weights .* are not a GeoUniPS model"):
             GeoUniPS.from_pretrained(name)
     assert asked == []
+    with pytest.raises(AssertionError, match="downloaded"):  # another file of a known repo: not the entry's weights
+        GeoUniPS.from_pretrained("facebook/VGGT-1B", filename="geounips_finetune.safetensors")
+    assert len(asked) == 1
 
 
 def test_a_file_that_names_its_preset_is_checked_against_that_preset_alone(micro, tmp_path: Path,

@@ -35,6 +35,13 @@ def test_detail_takes_the_frame_from_the_prior_and_the_bumps_from_the_shading():
     assert np.allclose(np.linalg.norm(out[mask], axis=1), 1) and not out[~mask].any()
     # measured: prior 19.2 deg, shading 11.9 deg, detail on the prior 4.0 deg
     assert _angle(out, truth, mask) < 0.5 * min(_angle(prior, truth, mask), _angle(shading, truth, mask))
+    # a fifth of the pixels unfitted (the stage gives them the prior): they keep the prior, untouched by the
+    # refused frame, and the fitted ones still gain the detail
+    fitted = mask & (np.random.default_rng(0).random(mask.shape) > 0.2)
+    stage = np.where(fitted[..., None], shading, prior)
+    part, _ = detail_on_prior(prior, stage, mask, fitted)
+    assert np.allclose(part[mask & ~fitted], prior[mask & ~fitted], atol=1e-6)
+    assert _angle(part, truth, fitted) < _angle(out, truth, fitted) + 0.5  # 4.0 deg with all fitted
 
 
 @pytest.mark.parametrize("change, allowed", [({}, True), ({"lambertian_residual": 0.31}, False),

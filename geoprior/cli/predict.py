@@ -41,7 +41,7 @@ from geoprior.predict.outputs import ObjectFiles, commit_result, shading_record,
 from geoprior.shading import MIN_IMAGES
 from geoprior.surface.outputs import OPTIONAL_FILES, SURFACE_FILES, write_surface_outputs
 
-from .ambient_photo import ambient_file, check_ambient_files, without_ambient
+from .ambient_photo import ambient_file, check_ambient_files
 from .common import (
     add_surface_options,
     camera_from_args,
@@ -184,8 +184,9 @@ def _write_object(folder: Path | SfmPose, out: Path, args: argparse.Namespace, p
         if done is not None and not (dest / PENDING).exists():  # files still to move out: not complete
             return done, True
         # ours, with a file missing (a run stopped half-way): redo it
-    obj = read_object(folder) if pose is None else read_image_files(pose.images, pose.pose_id)
-    obj = without_ambient(obj, ambient_path) if ambient_path is not None else obj
+    dark = [ambient_path] if ambient_path is not None else []  # a dark frame beside the images is none of them
+    obj = read_object(folder, exclude=dark) if pose is None else read_image_files(pose.images, pose.pose_id,
+                                                                                   exclude=dark)
     capture = check_object(obj, select_images(obj.num_images, args.max_images, args.seed))  # before the network
     for finding in capture.findings:
         _logger.warning("%s: capture: %s", name, finding.line())

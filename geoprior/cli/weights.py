@@ -24,8 +24,8 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     if not dst.parent.is_dir():
         raise UsageError(f"{dst.parent}: output folder does not exist")
     found = read_pretrained(args.checkpoint, args.preset or "auto")  # from_pretrained's reading: preset, settings
-    if found.known is not None and args.preset is None:  # the entry's preset, unchecked (from_pretrained's build
-        infer_preset(found.state_dict, preset=found.preset, source=str(found.path))  # checks): nothing built here
+    if found.known is not None and args.preset in (None, "auto"):  # the entry's preset, not matched: convert builds
+        infer_preset(found.state_dict, preset=found.preset, source=str(found.path))  # nothing, so check its shapes
     # how to run the weights travels inside the new file, so a copy of it keeps it
     save_safetensors(found.state_dict, dst, metadata=settings_metadata({**found.settings, "preset": found.preset}))
     print(f"{found.path} -> {dst}: {len(found.state_dict)} tensors, preset {found.preset}")

@@ -16,7 +16,7 @@ import json
 import logging
 import os
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Literal
@@ -222,6 +222,12 @@ def _report_unused(folder: Path, used: Sequence[Path], is_slot: Callable[[Path],
                         "; ".join(ignored[:_MAX_LISTED]), more)
 
 
+def _kept(files: Sequence[Path], exclude: Collection[PathLike]) -> list[Path]:
+    """``files`` less those that are one of ``exclude`` (however spelt: compared resolved)."""
+    gone = {os.path.realpath(p) for p in exclude}
+    return [p for p in files if os.path.realpath(p) not in gone] if gone else list(files)
+
+
 def _read_stack(files: Sequence[Path], folder: Path) -> tuple[np.ndarray, int]:
     """Read images into [K, H, W, 3] float32; every file must match the first one's size and bit depth."""
     if not files:
@@ -337,7 +343,7 @@ def _read_normal_mat(path: Path, size: tuple[int, int]) -> np.ndarray | None:
 # ----------------------------------------------------------------------------------------------------- readers
 
 
-def read_ps_folder(path: PathLike, *, prefix: str = "L") -> PSObject:
+def read_ps_folder(path: PathLike, *, prefix: str = "L", exclude: Collection[PathLike] = ()) -> PSObject:
     """Read an SDM-UniPS/GeoUniPS object folder (``X.data/``).
 
     Images: files named ``{prefix}*`` with a real image suffix (``IMAGE_EXTENSIONS``, any case), sorted by name
@@ -352,6 +358,7 @@ def read_ps_folder(path: PathLike, *, prefix: str = "L") -> PSObject:
     files = sorted(p for p in folder.iterdir() if p.name.startswith(prefix) and is_image_file(p))
     files = [p for p in files if p.name.lower() not in _RESERVED_NAMES]
     _report_unused(folder, files, lambda p: p.name.startswith(prefix), f"name does not start with {prefix!r}")
+    files = _kept(files, exclude)
     images, bit_depth = _read_stack(files, folder)
     size = images.shape[1:3]
     normal_gt, normal_file = read_normal_gt(folder, size)
@@ -378,7 +385,8 @@ def read_ps_folder(path: PathLike, *, prefix: str = "L") -> PSObject:
     )
 
 
-def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"] = "auto") -> PSObject:
+def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"] = "auto",
+                  exclude: Collection[PathLike] = ()) -> PSObject:
     """Read a DiLiGenT object folder ``pmsData/<obj>PNG`` (spec datasets.md 1.1).
 
     Images in ``filenames.txt`` order (16-bit RGB, /65535); ``light_directions.txt`` [K, 3] as given;
@@ -390,7 +398,7 @@ def read_diligent(path: PathLike, *, normal_source: Literal["auto", "mat", "png"
     list_file = folder / "filenames.txt"
     if not _companion(list_file):
         raise FileNotFoundError(f"{list_file}: missing (not a DiLiGenT object folder?)")
-    files = _listed_files(folder, list_file)
+    files = _kept(_listed_files(folder, list_file), exclude)
     images, bit_depth = _read_stack(files, folder)
     size = images.shape[1:3]
     dirs_file = folder / "light_directions.txt"
@@ -438,13 +446,14 @@ def _read_led_params(path: Path) -> dict[str, Any]:
     return {"camera": camera, "leds": leds}
 
 
-def read_luces(path: PathLike) -> PSObject:
+def read_luces(path: PathLike, *, exclude: Collection[PathLike] = ()) -> PSObject:
     """Read a LUCES object folder: ``01.png … 52.png`` (16-bit), ``mask.png``, ``normals.png`` (16-bit, decoded
     2v/65535 - 1, which is already the DiLiGenT frame) and ``led_params.txt`` (raw numbers in ``meta``; near-field
     LEDs, so ``light_dirs`` stays None)."""
     folder = _require_dir(path)
     files = sorted((p for p in folder.iterdir() if is_image_file(p) and p.stem.isdigit()), key=_natural_key)
     _report_unused(folder, files, lambda p: p.stem.isdigit(), "name is not a number")
+    files = _kept(files, exclude)
     images, bit_depth = _read_stack(files, folder)
     size = images.shape[1:3]
     normal_file = folder / "normals.png"
@@ -460,7 +469,7 @@ def read_luces(path: PathLike) -> PSObject:
     )
 
 
-def read_image_folder(path: PathLike) -> PSObject:
+def read_image_folder(path: PathLike, *, exclude: Collection[PathLike] = ()) -> PSObject:
     """Read every image file of a folder (natural sort; mask/normal/preview names excluded), an optional
     ``mask.png`` and, when present, a GT normal map of :data:`GT_NORMAL_FILES` (a file this reader knows is never
     dropped). No lights."""
@@ -469,6 +478,7 @@ def read_image_folder(path: PathLike) -> PSObject:
         (p for p in folder.iterdir() if is_image_file(p) and p.name.lower() not in _RESERVED_NAMES), key=_natural_key
     )
     _report_unused(folder, files, lambda p: True, "")
+    files = _kept(files, exclude)
     images, bit_depth = _read_stack(files, folder)
     size = images.shape[1:3]
     normal_gt, normal_file = read_normal_gt(folder, size)
@@ -526,10 +536,10 @@ def files_fingerprint(files: Sequence[Path], source: str) -> dict[str, Any]:
     return {"path": source, **_files_digest({f"{k:06d}:{f}": f for k, f in enumerate(resolved)})}
 
 
-def read_image_files(files: Sequence[PathLike], name: str) -> PSObject:
-    """An object from an explicit list of image files (all one size and bit depth), in that order; no mask, GT or
-    lights (the whole frame is the object)."""
-    paths = [Path(f) for f in files]
+def read_image_files(files: Sequence[PathLike], name: str, *, exclude: Collection[PathLike] = ()) -> PSObject:
+    """An object from an explicit list of image files (all one size and bit depth), in that order, less
+    ``exclude``; no mask, GT or lights (the whole frame is the object)."""
+    paths = _kept([Path(f) for f in files], exclude)
     for path in paths:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such image file ({name})")
@@ -551,8 +561,10 @@ def detect_format(path: PathLike) -> Literal["diligent", "luces", "ps_folder", "
     return "image_folder"
 
 
-def read_object(path: PathLike) -> PSObject:
-    """Read an object folder in whichever supported format it is (see :func:`detect_format`)."""
+def read_object(path: PathLike, *, exclude: Collection[PathLike] = ()) -> PSObject:
+    """Read an object folder in whichever supported format it is (see :func:`detect_format`). ``exclude``: files
+    its reader would take as images that are not (a dark frame kept beside them): left out before anything is
+    read, light rows included (a light file then lists the images left)."""
     readers = {
         "diligent": read_diligent,
         "luces": read_luces,
@@ -560,7 +572,7 @@ def read_object(path: PathLike) -> PSObject:
         "image_folder": read_image_folder,
     }
     kind = detect_format(path)
-    obj = readers[kind](path)
+    obj = readers[kind](path, exclude=exclude)
     obj.meta["format"] = kind
     _logger.info("%s", describe_object(obj, kind))
     return obj

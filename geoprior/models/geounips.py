@@ -369,7 +369,9 @@ def read_pretrained(name_or_path: str | Path, config: str | GeoUniPSConfig = "au
                                   f"({known.description}); load them with {known.loader}")
 
     text = os.fspath(name_or_path)
-    refuse_another_network(text, None if Path(text).expanduser().exists() else known_weights(text))  # no download
+    named = None if Path(text).expanduser().exists() else known_weights(text)
+    if named is not None and filename in (None, named.filename):  # the entry's own file: refused with no download
+        refuse_another_network(text, named)
     path, known = locate_weights(name_or_path, filename=filename, revision=revision, sha256=sha256)
     refuse_another_network(path, known)  # a Hub spec of a known file ('org/name/file')
     sd = read_geounips_state_dict(path, key_filter=known.load_key_filter() if known else None)

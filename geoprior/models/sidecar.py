@@ -94,10 +94,10 @@ def read_sidecar(checkpoint: str | Path | None) -> dict[str, Any]:
         embedded = check_sidecar(json.loads(stored), where)
     except json.JSONDecodeError as err:
         raise ValueError(f"{where}: not JSON ({err})") from None
-    inference = {**data.get("inference", {}), **embedded.get("inference", {})}
+    inference = {**(data.get("inference") or {}), **(embedded.get("inference") or {})}
     merged = {**data, **embedded, **({"inference": inference} if inference else {})}
     overruled = [key for key in sorted(set(data) & set(embedded) - {"inference"}) if data[key] != embedded[key]]
-    overruled += [f"inference.{key}" for key in sorted(data.get("inference", {}))
+    overruled += [f"inference.{key}" for key in sorted(data.get("inference") or {})
                   if data["inference"][key] != inference[key]]
     if overruled:
         _logger.warning("%s: the sidecar %s says otherwise on %s: the weights' own header is used", checkpoint,

@@ -58,11 +58,14 @@ def preview_stack(obj: PSObject, indices: np.ndarray) -> np.ndarray:
 
 
 def shading_record(mode: str | None, stage: Any) -> dict[str, Any]:
-    """What the shading stage did, in result.json: its mode, whether its normals were kept, why (the statistic that
-    decided), the statistics it read and the bounds of its rule."""
+    """What the shading stage did, in result.json: its mode, whether its normals were kept, the outcome ("applied",
+    "detail": the network's frame with the shading's detail, or "network"), why (the statistic that decided), the
+    statistics it read and the bounds of its rule."""
     if stage is None:
-        return {"mode": mode or "off", "applied": False, "reason": "shading off"}
-    return {"mode": mode, "applied": bool(stage.applied), "reason": stage.reason, "statistics": stage.statistics,
+        return {"mode": mode or "off", "applied": False, "outcome": "network", "reason": "shading off"}
+    outcome = "applied" if stage.applied else "detail" if "detail" in stage.statistics else "network"
+    return {"mode": mode, "applied": bool(stage.applied), "outcome": outcome, "reason": stage.reason,
+            "statistics": stage.statistics,
             "thresholds": dict(getattr(stage, "thresholds", THRESHOLDS)), "albedo": stage.albedo is not None}
 
 

@@ -185,7 +185,8 @@ def usable_prior(mask: np.ndarray, prior: np.ndarray) -> tuple[np.ndarray, np.nd
 
 @dataclass(frozen=True)
 class UncalibratedResult(StageResult):
-    """normals [H, W, 3] float32 unit on ``mask`` (the prior's unless ``applied``); mask [H, W] bool: the input
+    """normals [H, W, 3] float32 unit on ``mask`` (the prior's unless ``applied``, or with the fit's detail
+    when ``statistics["detail"]`` is there: :mod:`.detail`); mask [H, W] bool: the input
     mask where the prior is a finite non-zero normal; albedo [H, W, 3] float32 (the 99th percentile over the
     fitted pixels = 1; None unless applied); lights [K, 3] light vectors of the resolved fit (direction x
     intensity, one common factor; NaN for images left out or when nothing was fitted); fitted [H, W] bool pixels
@@ -315,7 +316,7 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     out = np.zeros((height, width, 3), np.float32)
     out[valid] = normals
     if not decision.apply and detail_allowed(stats):  # a sound fit in an unsure frame: its detail on the network's
-        detailed, sigma = detail_on_prior(target, out, valid)
+        detailed, sigma = detail_on_prior(target, out, valid, fitted_map)
         stats["detail"] = {"applied": True, "sigma_px": sigma}
         return UncalibratedResult(detailed, valid, None, lights_none, fitted_map, False,
                                   f"{decision.reason}; with the shading's detail (finer than {sigma:.1f} px)", stats)
