@@ -52,10 +52,10 @@ def reads(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     log = tmp_path / "reads.log"
 
     def logged(reader):
-        def read(folder):
+        def read(folder, **options):  # options: the reader's own (exclude)
             with open(log, "a") as handle:  # O_APPEND: lines of both ranks stay whole
                 handle.write(Path(folder).name + "\n")
-            return reader(folder)
+            return reader(folder, **options)
         return read
 
     monkeypatch.setattr(geoprior.cli.predict, "read_object", logged(geoprior.cli.predict.read_object))

@@ -27,9 +27,9 @@ def reads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     seen: list[str] = []
     original = cli.read_object
 
-    def counting(folder):
+    def counting(folder, **options):  # options: the reader's own (exclude)
         seen.append(Path(folder).name)
-        return original(folder)
+        return original(folder, **options)
 
     monkeypatch.setattr(cli, "read_object", counting)
     return seen
