@@ -69,5 +69,6 @@ def test_auto_keeps_the_detail_of_a_refused_sound_fit_and_nothing_else(monkeypat
     monkeypatch.setattr(stage, "detail_allowed", lambda stats: False)
     kept = uncalibrated_ps(scene.images, scene.mask, prior)
     assert "detail" not in kept.statistics and np.allclose(kept.normals[scene.mask], prior[scene.mask], atol=1e-6)
+    assert (applied.outcome, detail.outcome, kept.outcome) == ("applied", "detail", "network")
     on = uncalibrated_ps(scene.images, scene.mask, prior, mode="on")
     assert on.applied and "detail" not in on.statistics

@@ -27,8 +27,8 @@ def ambient_file(pattern: str | Path, source: Path | SfmPose, name: str) -> Path
     """The ambient photograph of the object ``source`` (its folder, or an SfMData pose) whose output name is
     ``name``: ``pattern`` with :data:`PLACEHOLDERS` filled in."""
     folder = source.images[0].parent if isinstance(source, SfmPose) else Path(source)
-    values = {"{object}": name, "{folder}": str(folder)}
-    return Path(re.sub(r"\{object\}|\{folder\}", lambda found: values[found.group(0)], str(pattern)))
+    values = dict(zip(PLACEHOLDERS, (name, str(folder)), strict=True))
+    return Path(re.sub("|".join(map(re.escape, PLACEHOLDERS)), lambda found: values[found.group(0)], str(pattern)))
 
 
 def check_ambient_files(pattern: str | Path, sources: Sequence[Path | SfmPose], names: Sequence[str]) -> None:

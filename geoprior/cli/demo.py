@@ -186,13 +186,12 @@ def run_real_demo(out: Path, *, checkpoint: Path | None = None, overwrite: bool 
     summary = np.concatenate(row, axis=1)
     atomic_write(out / "summary.png", lambda tmp: _imwrite(tmp, summary), overwrite=True)
     default = stages["default"]
-    outcome = "applied" if default.applied else "detail" if "detail" in default.statistics else "network"
     scalars = {k: v for k, v in default.statistics.items() if isinstance(v, (int, float, str, bool, type(None)))}
     results = {"capture": BASKET_ATTRIBUTION, "images": len(images), "size": list(obj.size), "checkpoint": str(ckpt),
                "model": describe_checkpoint(Path(ckpt), model.pretrained_settings),
                "network_time_s": float(network.time_s),
-               "default": {"outcome": outcome, "reason": default.reason, "detail": default.statistics.get("detail"),
-                           "statistics": scalars}}
+               "default": {"outcome": default.outcome, "reason": default.reason,
+                           "detail": default.statistics.get("detail"), "statistics": scalars}}
     atomic_write_text(out / "results.json", json.dumps(results, indent=2), overwrite=True)
     return results
 

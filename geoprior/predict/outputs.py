@@ -63,8 +63,7 @@ def shading_record(mode: str | None, stage: Any) -> dict[str, Any]:
     statistics it read and the bounds of its rule."""
     if stage is None:
         return {"mode": mode or "off", "applied": False, "outcome": "network", "reason": "shading off"}
-    outcome = "applied" if stage.applied else "detail" if "detail" in stage.statistics else "network"
-    return {"mode": mode, "applied": bool(stage.applied), "outcome": outcome, "reason": stage.reason,
+    return {"mode": mode, "applied": bool(stage.applied), "outcome": stage.outcome, "reason": stage.reason,
             "statistics": stage.statistics,
             "thresholds": dict(getattr(stage, "thresholds", THRESHOLDS)), "albedo": stage.albedo is not None}
 

@@ -258,10 +258,18 @@ def _joint(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, ambient: 
         return part_b, ambient, lights, part_kept, part_shadow
     b = b.copy()
     b[rows] = part_b
+    b, kept, shadow = _pixels_under(intensity, readable, b, ambient, lights, spread, floor)
+    return b, ambient, lights, kept, shadow
+
+
+def _pixels_under(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, ambient: np.ndarray,
+                  lights: np.ndarray, spread: float, floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pixel's b [P, 3] from the start ``b`` under fixed images' coefficients (``ambient`` [K], ``lights``
+    [3, K]): the values classified, then two of the tied model's Gauss-Newton rounds. Returns (b, kept, shadow)."""
     kept, shadow = _classify(intensity, readable, b, ambient, lights, spread, floor)
     fixed = np.concatenate([ambient[None], lights], axis=0)
     b, _, _, kept, shadow = _tied(intensity, readable, b, kept, shadow, 2, spread, floor, fixed=fixed)
-    return b, ambient, lights, kept, shadow
+    return b, kept, shadow
 
 
 def _all_pixels(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarray, found: AmbientFit,
@@ -277,9 +285,7 @@ def _all_pixels(matrix: IntensityMatrix, prior: np.ndarray, rank3_fit: np.ndarra
     rows = prior[:, None, :] * ambient[None, :, None] + lights.T[None]  # [P, K, 3]
     gram = np.einsum("pk,pki,pkj->pij", weights, rows, rows) + 1e-9 * np.eye(3)
     b = solve3(gram, np.einsum("pk,pk,pki->pi", weights, intensity, rows))
-    kept, shadow = _classify(intensity, readable, b, ambient, lights, spread, floor)
-    coefficients = np.concatenate([ambient[None], lights], axis=0)
-    b, _, _, kept, shadow = _tied(intensity, readable, b, kept, shadow, 2, spread, floor, fixed=coefficients)
+    b, kept, shadow = _pixels_under(intensity, readable, b, ambient, lights, spread, floor)
     return _summary(matrix, rank3_fit, b, ambient, lights, kept, shadow)
 
 

@@ -165,6 +165,12 @@ class StageResult:
     reason: str
     statistics: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def outcome(self) -> str:
+        """"applied" (the stage's normals), "detail" (the prior's frame with the fit's detail, :mod:`.detail`) or
+        "network" (the prior's normals)."""
+        return "applied" if self.applied else "detail" if "detail" in self.statistics else "network"
+
     @classmethod
     def prior_kept(cls, prior: np.ndarray, valid: np.ndarray, lights: np.ndarray, reason: str,
                    statistics: dict[str, Any] | None = None, fitted: np.ndarray | None = None) -> StageResult:
