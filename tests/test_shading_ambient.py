@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from geoprior.render.blob import render_blob
-from geoprior.shading.ambient import ambient_fit
+from geoprior.shading.ambient import ambient_fit, refit_ambient
 from geoprior.shading.factor import IntensityMatrix, factorise, unit
 
 
@@ -36,3 +36,24 @@ def test_joint_steps_find_the_ambient_part_the_alternation_stops_short_of(seed, 
     alternated, joint = errors
     # measured: alternated 0.025 / 0.031 / 0.0095, joint 4e-6 / 5e-9 / 5e-9
     assert joint < 1e-4 and alternated > 0.005 and joint < alternated / 100, errors
+
+
+def test_the_refit_in_the_resolved_frame_repairs_a_misshapen_ambient_image():
+    """The ambient refit keeps the resolved normals' directions and refits everything else: given pseudo-normals
+    whose lengths carry an n_z-dependent factor (what a boost of the ambient's Lorentz ambiguity leaves in the tied
+    fit's albedo), it finds the ambient image albedo x ambient exactly, though the given lengths' shape is off."""
+    values, b, ambient = _exact_values(0, 16)
+    scene = render_blob(size=64, num_lights=16, seed=0)
+    lights = scene.light_dirs.T.astype(np.float64)
+    normals = unit(b)
+    misshapen = b * (1.6 - normals[:, 2:3])
+    matrix = IntensityMatrix(values, values > 0, np.ones(values.shape[1], bool), 0.0, None)
+    rank3 = factorise(matrix, normals)
+    truth = np.linalg.norm(b, axis=1)[:, None] * ambient[None]
+    fit = refit_ambient(matrix, misshapen, lights, np.ones(len(b), bool), rank3.b @ rank3.lights)
+    given = np.linalg.norm(misshapen, axis=1)[:, None] * ambient[None]
+    given = given * np.median(truth / given)  # the lengths' shape, not their common scale
+    error = float(np.median(np.abs(fit.image[:, None] * fit.ambient[None] - truth) / truth))
+    assert float(np.median(np.abs(given - truth) / truth)) > 0.05
+    assert error < 1e-6, error  # 6e-9 measured (an alternation of the two halves stopped at 0.63)
+    assert np.ptp(fit.ambient) == 0.0  # one level shared by every image

@@ -15,7 +15,10 @@ fit, saturated and unreadable values; values the fit puts in shadow are fitted a
    alternation crawls along the direction where the ambient trades against the lights' common component.
 
 The images less |b| ambient_k are then one distant light per image again, and the rest of the stage (rank-3
-factorisation, integrability to GBR, its resolution) runs on them unchanged.
+factorisation, integrability to GBR, its resolution) runs on them unchanged. Once that is resolved,
+:func:`refit_ambient` fits the ambient again with the resolved normals' directions fixed (the tied fit's |b|
+carries the ambiguity's n_z-dependent factor, so its ambient image is misshapen where the normals tilt), and the
+stage runs once more on the images less it (:mod:`.stage`).
 
 Tried and left out: a free rank-4 factorisation with the ambient as the functional w . F_k = 1 and its image set
 by the shadowed values (the lights' common z-component mimics a constant ambient: share 0.4-0.7 found on renders
@@ -34,7 +37,7 @@ import numpy as np
 from geoprior.blas import one_blas_thread
 from geoprior.shading.factor import IntensityMatrix, solve3, solve_lights
 
-__all__ = ["AmbientFit", "ambient_fit", "remove_ambient"]
+__all__ = ["AmbientFit", "ambient_fit", "refit_ambient", "remove_ambient"]
 
 
 def _solve_batched(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -83,18 +86,24 @@ def _tied(intensity: np.ndarray, readable: np.ndarray, b: np.ndarray, kept: np.n
             b = _tied_pixels(intensity, b, kept, shadow, ambient, lights)
             kept, shadow = _classify(intensity, readable, b, ambient, lights, spread, floor)
             continue
-        albedo = np.linalg.norm(b, axis=1)
-        lit_rows = np.concatenate([albedo[:, None], b], axis=1)  # [P, 4]
-        w_lit, w_shadow = kept.astype(np.float64), shadow.astype(np.float64)
-        gram = (w_lit.T @ _outer(lit_rows)).reshape(-1, 4, 4)
-        gram[:, 0, 0] += w_shadow.T @ albedo**2
-        rhs = (w_lit * intensity).T @ lit_rows
-        rhs[:, 0] += (w_shadow * intensity).T @ albedo
-        coefficients = np.linalg.solve(gram + 1e-9 * np.eye(4), rhs[..., None])[..., 0].T
+        coefficients = _image_coefficients(intensity, b, kept, shadow)
         ambient, lights = coefficients[0], coefficients[1:]
         b = _tied_pixels(intensity, b, kept, shadow, ambient, lights)
         kept, shadow = _classify(intensity, readable, b, ambient, lights, spread, floor)
     return b, coefficients[0], coefficients[1:], kept, shadow
+
+
+def _image_coefficients(intensity: np.ndarray, b: np.ndarray, kept: np.ndarray, shadow: np.ndarray) -> np.ndarray:
+    """Each image's (ambient_k, l_k) [4, K] by least squares under the pixels' fixed b [P, 3]: its ``kept`` (lit)
+    values are |b| ambient_k + b . l_k, its ``shadow`` ones |b| ambient_k."""
+    albedo = np.linalg.norm(b, axis=1)
+    lit_rows = np.concatenate([albedo[:, None], b], axis=1)  # [P, 4]
+    w_lit, w_shadow = kept.astype(np.float64), shadow.astype(np.float64)
+    gram = (w_lit.T @ _outer(lit_rows)).reshape(-1, 4, 4)
+    gram[:, 0, 0] += w_shadow.T @ albedo**2
+    rhs = (w_lit * intensity).T @ lit_rows
+    rhs[:, 0] += (w_shadow * intensity).T @ albedo
+    return np.linalg.solve(gram + 1e-9 * np.eye(4), rhs[..., None])[..., 0].T
 
 
 def _tied_pixels(intensity: np.ndarray, b: np.ndarray, kept: np.ndarray, shadow: np.ndarray, ambient: np.ndarray,
@@ -305,6 +314,102 @@ def _summary(matrix: IntensityMatrix, rank3_fit: np.ndarray, b: np.ndarray, coef
     residual3 = float(np.sum((intensity - np.clip(rank3_fit, 0, None))[used] ** 2))
     gain = 1.0 - residual4 / residual3 if residual3 > 0 else 0.0
     return AmbientFit(albedo, coefficients, share, gain, lights)
+
+
+def _albedo_under(intensity: np.ndarray, normals: np.ndarray, ambient: np.ndarray, lights: np.ndarray,
+                  kept: np.ndarray, shadow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(each pixel's albedo [P] by least squares, the shading [P, K]) for I = albedo (ambient_k + [lit] n . l_k)
+    on its ``kept`` (lit) and ``shadow`` values, the unit ``normals`` [P, 3], ``ambient`` [K], ``lights`` [3, K]."""
+    shading = ambient[None] + kept * (normals @ lights)
+    used = kept | shadow
+    return np.sum(used * intensity * shading, axis=1) / np.maximum(np.sum(used * shading**2, axis=1), 1e-12), shading
+
+
+def _fixed_direction_steps(intensity: np.ndarray, normals: np.ndarray, ambient: float, lights: np.ndarray,
+                           kept: np.ndarray, shadow: np.ndarray, steps: int = 10, damping: float = 1e-3
+                           ) -> tuple[float, np.ndarray]:
+    """Levenberg-Marquardt steps on I = albedo_p (ambient + [lit] n_p . l_k) over the ``kept`` (lit) and
+    ``shadow`` values, the unit ``normals`` [P, 3] fixed: one ``ambient`` for every image, ``lights`` [3, K], each
+    pixel's albedo eliminated (1 x 1 blocks: a (1 + 3K)-square solve a step). Returns (ambient, lights)."""
+    used, lit = (kept | shadow).astype(np.float64), kept.astype(np.float64)
+    count, images = intensity.shape
+
+    def cost_of(ambient: float, lights: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        albedo, shading = _albedo_under(intensity, normals, np.full(images, ambient), lights, kept, shadow)
+        residual = (intensity - albedo[:, None] * shading) * used
+        return float(np.sum(residual**2)), residual, shading, albedo
+
+    cost, residual, shading, albedo = cost_of(ambient, lights)
+    for _ in range(steps):
+        # derivatives of each value's model: by the ambient albedo_p, by l_k albedo_p n_p (lit), by albedo_p s_pk
+        by_pixel = np.maximum(np.sum(used * shading**2, axis=1), 1e-12)  # [P]
+        pixel_grad = np.sum(used * residual * shading, axis=1)
+        by_ambient = albedo[:, None] * used  # [P, K]
+        by_light = albedo[:, None, None] * normals[:, None, :] * lit[..., None]  # [P, K, 3]
+        size = 1 + 3 * images
+        blocks = np.zeros((size, size))
+        blocks[0, 0] = np.sum(by_ambient**2)
+        cross = np.einsum("pk,pki->ki", by_ambient, by_light).reshape(-1)
+        blocks[0, 1:], blocks[1:, 0] = cross, cross
+        for k, block in enumerate(np.einsum("pki,pkj->kij", by_light, by_light)):
+            blocks[1 + 3 * k:4 + 3 * k, 1 + 3 * k:4 + 3 * k] = block
+        grad = np.concatenate([[np.sum(by_ambient * residual)], np.einsum("pki,pk->ki", by_light, residual).ravel()])
+        couple = np.concatenate([np.sum(by_ambient * shading, axis=1)[:, None],
+                                 (by_light * (shading * used)[..., None]).reshape(count, -1)], axis=1)  # [P, size]
+        scaled = couple / by_pixel[:, None]
+        reduced = blocks - scaled.T @ couple
+        reduced += damping * np.diag(np.diag(reduced)) + 1e-12 * np.eye(size)
+        try:
+            step = np.linalg.solve(reduced, grad - scaled.T @ pixel_grad)
+        except np.linalg.LinAlgError:
+            break
+        trial = (ambient + float(step[0]), lights + step[1:].reshape(images, 3).T)
+        trial_cost, trial_residual, trial_shading, trial_albedo = cost_of(*trial)
+        if trial_cost < cost:
+            (ambient, lights), cost, residual, shading, albedo = trial, trial_cost, trial_residual, trial_shading, \
+                trial_albedo
+            damping = max(damping / 3, 1e-9)
+        else:
+            damping *= 10
+    return ambient, lights
+
+
+#: The refit's steps run on an even subsample of at most this many fitted pixels; every pixel's albedo follows.
+REFIT_PIXELS = 20_000
+
+
+def refit_ambient(matrix: IntensityMatrix, b: np.ndarray, lights: np.ndarray, rows: np.ndarray,
+                  rank3_fit: np.ndarray, *, rounds: int = 4, spread: float = 2.5, floor: float = 0.02) -> AmbientFit:
+    """The ambient of ``matrix`` (P pixels) refitted in the resolved frame: the directions of the resolved
+    pseudo-normals b [P, 3] stay fixed (only the ``rows`` [P] bool, the fitted pixels, are used) and ``lights``
+    [3, K] give the first lit / shadowed classes; then I = albedo_p (ambient + [lit] n_p . l_k), one ambient for
+    every image (a room light and the exposure stay while the moving light moves), by ``rounds`` of
+    :func:`_fixed_direction_steps` on at most :data:`REFIT_PIXELS` pixels, the values reclassified after each
+    (highlights left out). Why: the tied fit's albedo |b| carries the Lorentz ambiguity's n_z-dependent factor
+    (a boost trades the ambient against the lights' common component and tilts the normals), so the ambient image
+    it removes is misshapen where the normals tilt; with the directions fixed in the resolved frame, it is not.
+    ``rank3_fit`` [P, K] is the rank-3 product, for the comparison (:class:`AmbientFit`)."""
+    intensity, images = matrix.intensity, matrix.images
+    readable = (matrix.usable if matrix.readable is None else matrix.readable) & images[None] & rows[:, None]
+    b = np.where(np.isfinite(b), b, 0.0)
+    normals = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    direct = b @ lights
+    kept, shadow = readable & (direct > 0), readable & (direct <= 0)
+    start = _image_coefficients(intensity, b, kept, shadow)
+    ambient, lights = float(np.median(start[0, images])) if images.any() else 0.0, start[1:] * images[None]
+    fitted = np.flatnonzero(rows)
+    part = fitted[np.unique(np.linspace(0, len(fitted) - 1, min(len(fitted), REFIT_PIXELS)).astype(int))] \
+        if len(fitted) else fitted
+    with one_blas_thread():  # small products (see _joint)
+        for _ in range(rounds):
+            ambient, lights = _fixed_direction_steps(intensity[part], normals[part], ambient, lights, kept[part],
+                                                     shadow[part])
+            lights = lights * images[None]
+            levels = np.where(images, ambient, 0.0)
+            albedo, _ = _albedo_under(intensity, normals, levels, lights, kept, shadow)
+            kept, shadow = _classify(intensity, readable, normals * albedo[:, None], levels, lights, spread, floor)
+    albedo, _ = _albedo_under(intensity, normals, levels, lights, kept, shadow)
+    return _summary(matrix, rank3_fit, normals * albedo[:, None], levels, lights, kept, shadow)
 
 
 def remove_ambient(matrix: IntensityMatrix, fit: AmbientFit, *, dark: float = 0.02) -> IntensityMatrix:

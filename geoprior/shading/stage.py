@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from geoprior.shading.ambient import AmbientFit, ambient_fit, remove_ambient
+from geoprior.shading.ambient import AmbientFit, ambient_fit, refit_ambient, remove_ambient
 from geoprior.shading.decide import Decision, decide, lambertian_residual, light_statistics
 from geoprior.shading.detail import detail_allowed, detail_on_prior
 from geoprior.shading.factor import Factorisation, IntensityMatrix, factorise, intensity_matrix, unit
@@ -122,6 +122,49 @@ def _resolve(matrix: IntensityMatrix, fit: Factorisation, target: np.ndarray, va
                  lambertian_residual=lambertian_residual(matrix.intensity[fitted][:, fit.images], b[fitted],
                                                          lights[:, fit.images]))
     return _Resolved(fit, fitted, fitted_map, stats, None, b, lights, normals)
+
+
+def _ambient_pass(original: IntensityMatrix, ambient: AmbientFit, target: np.ndarray, valid: np.ndarray, dark: float,
+                  depth_scale: str, max_highlight_error_deg: float) -> tuple[IntensityMatrix, _Resolved]:
+    """(the images less the ``ambient`` part, the stage's resolution of them): the rank-3 factorisation of
+    ``original`` less albedo x ambient_k, :func:`_resolve`, and the residual of ambient + direct against the
+    images themselves (``lambertian_residual``; the direct part's alone is ``lambertian_residual_direct``)."""
+    matrix = remove_ambient(original, ambient, dark=dark)
+    best = _resolve(matrix, factorise(matrix, target[valid]), target[valid], valid, depth_scale,
+                    max_highlight_error_deg)
+    if best.b is not None:
+        rows, used = best.fitted, best.fit.images
+        direct = np.clip(best.b[rows] @ best.lights[:, used], 0, None)
+        left = float(np.abs(matrix.intensity[rows][:, used] - direct).sum())
+        best.stats.update(lambertian_residual_direct=best.stats["lambertian_residual"],
+                          lambertian_residual=left / max(float(np.abs(original.intensity[rows][:, used]).sum()),
+                                                         1e-12))
+    return matrix, best
+
+
+def _refit_pass(original: IntensityMatrix, ambient: AmbientFit, rank3_fit: np.ndarray, first: _Resolved,
+                target: np.ndarray, valid: np.ndarray, mode: str, dark: float, depth_scale: str,
+                max_highlight_error_deg: float
+                ) -> tuple[AmbientFit, tuple[IntensityMatrix, _Resolved] | None, dict[str, Any]]:
+    """The ambient refitted under the ``first`` pass's resolved normals (:func:`.ambient.refit_ambient`) and the
+    stage run again on the images less it, when the refit still finds an ambient light (:data:`AMBIENT_SHARE`);
+    the second pass is taken when it is applied too. ``rank3_fit`` [P, K]: the rank-3 product. Returns (the
+    refit, (matrix, resolution) or None: keep the first, the record: share and share_first, used, reason, and
+    both passes' lambertian_residual and integrability_gap)."""
+    again = refit_ambient(original, first.b, first.lights, first.fitted, rank3_fit)
+    share = float(np.mean(again.share))
+    record: dict[str, Any] = {"share": share, "share_first": float(np.mean(ambient.share)), "used": False}
+    if share < AMBIENT_SHARE:
+        record["reason"] = f"the refit's ambient share {share:.3f} < {AMBIENT_SHARE}: the first pass stands"
+        return again, None, record
+    matrix, best = _ambient_pass(original, again, target, valid, dark, depth_scale, max_highlight_error_deg)
+    decision = None if best.reason is not None or mode == "on" else decide(best.stats)
+    record.update(used=best.reason is None and (decision is None or decision.apply),
+                  lambertian_residual=[first.stats["lambertian_residual"], best.stats.get("lambertian_residual")],
+                  integrability_gap=[first.stats["integrability_gap"], best.stats.get("integrability_gap")])
+    record["reason"] = "the second pass, on the images less the refitted ambient" if record["used"] else \
+        f"the second pass was refused ({best.reason or decision.reason}): the first pass stands"
+    return again, (matrix, best) if record["used"] else None, record
 
 
 def _near_corrected(matrix: IntensityMatrix, best: _Resolved, valid: np.ndarray) -> _Resolved:
@@ -268,9 +311,11 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     "prior": the prior's GBR is kept. rank 3: one distant light per image; 4: plus an ambient light (albedo x
     ambient_k added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4 when the ambient part is
     at least :data:`AMBIENT_SHARE` of the images (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"``
-    [K], ``"ambient"`` [K] in the lights' units). ambient_photo [H, W, 3] / [H, W]: a photograph with the moving
-    light off, subtracted from every image first (same type and scale; where it or an image is clipped the value is
-    left out); rank "auto" then still checks what ambient is left.
+    [K], ``"ambient"`` [K] in the lights' units), and then, once the first pass is resolved and would apply, the
+    ambient refitted under its normals and the stage run again on the images less it (``"ambient_refit"``:
+    :func:`.ambient.refit_ambient`; None when rank 4 was asked for or not taken). ambient_photo [H, W, 3] /
+    [H, W]: a photograph with the moving light off, subtracted from every image first (same type and scale;
+    where it or an image is clipped the value is left out); rank "auto" then still checks what ambient is left.
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
     prior = np.asarray(prior, dtype=np.float64)
@@ -295,25 +340,26 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         return keep(f"only {int(matrix.images.sum())} of {num} images have enough lit, unsaturated values "
                     f"(needs {MIN_IMAGES})", {"saturated_fraction": matrix.saturated_fraction})
     fit = factorise(matrix, target[valid])
-    ambient = ambient_fit(matrix, target[valid], fit.b @ fit.lights) if rank != 3 else None
+    rank3_fit = fit.b @ fit.lights
+    ambient = ambient_fit(matrix, target[valid], rank3_fit) if rank != 3 else None
     chosen, rank_reason = _choose_rank(rank, ambient)
     original = matrix
     if chosen == 4 and ambient is not None:
-        matrix = remove_ambient(matrix, ambient, dark=dark)
-        fit = factorise(matrix, target[valid])
-    best = _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)
-    if chosen == 4 and best.b is not None:  # the residual of ambient + direct against the images themselves
-        rows, used = best.fitted, best.fit.images
-        direct = np.clip(best.b[rows] @ best.lights[:, used], 0, None)
-        left = float(np.abs(matrix.intensity[rows][:, used] - direct).sum())
-        best.stats.update(lambertian_residual_direct=best.stats["lambertian_residual"],
-                          lambertian_residual=left / max(float(np.abs(original.intensity[rows][:, used]).sum()),
-                                                         1e-12))
+        matrix, best = _ambient_pass(original, ambient, target, valid, dark, depth_scale, max_highlight_error_deg)
+    else:
+        best = _resolve(matrix, fit, target[valid], valid, depth_scale, max_highlight_error_deg)
+    refit: dict[str, Any] | None = None
+    if chosen == 4 and rank == "auto" and best.reason is None and (mode == "on" or decide(best.stats).apply):
+        again, second, refit = _refit_pass(original, ambient, rank3_fit, best, target, valid, mode, dark,
+                                           depth_scale, max_highlight_error_deg)
+        if second is not None:
+            (matrix, best), ambient = second, again
     if best.b is not None and best.stats.get("near_light"):  # after the statistics the decision reads (distant fit)
         best = _near_corrected(matrix, best, valid)
     stats = {**best.stats, "rank": chosen, "rank_reason": rank_reason, "ambient_photo": off is not None,
              "ambient_share": [float(v) for v in ambient.share] if ambient is not None else None,
-             "ambient_explained_gain": ambient.explained_gain if ambient is not None else None}
+             "ambient_explained_gain": ambient.explained_gain if ambient is not None else None,
+             "ambient_refit": refit}
     if best.reason is not None:
         return keep(best.reason, stats, best.fitted_map)
     fit, b, lights, normals, fitted, fitted_map = (best.fit, best.b, best.lights, best.normals, best.fitted,
