@@ -57,3 +57,23 @@ def test_the_refit_in_the_resolved_frame_repairs_a_misshapen_ambient_image():
     assert float(np.median(np.abs(given - truth) / truth)) > 0.05
     assert error < 1e-6, error  # 6e-9 measured (an alternation of the two halves stopped at 0.63)
     assert np.ptp(fit.ambient) == 0.0  # one level shared by every image
+
+
+def test_the_refit_keeps_the_first_ambient_where_it_refits_nothing_and_never_fails_on_nothing():
+    """Pixels outside the refitted rows keep the ambient part given for them (the first fit's: without it, the
+    second pass would see their whole ambient); no rows, no images or no rounds give an answer, not an error."""
+    values, b, ambient = _exact_values(0, 16)
+    lights = render_blob(size=64, num_lights=16, seed=0).light_dirs.T.astype(np.float64)
+    matrix = IntensityMatrix(values, values > 0, np.ones(values.shape[1], bool), 0.0, None)
+    rows = np.arange(len(b)) % 2 == 0
+    elsewhere = np.linspace(0.1, 0.5, len(b))
+    fit = refit_ambient(matrix, b, lights, rows, values, elsewhere=elsewhere)
+    part = fit.image * fit.ambient[0]
+    assert np.allclose(part[~rows], elsewhere[~rows])
+    truth = np.linalg.norm(b, axis=1) * ambient[0]
+    assert np.allclose(part[rows], truth[rows], rtol=1e-6)  # the refitted rows: their own ambient
+    for empty in (refit_ambient(matrix, b, lights, np.zeros(len(b), bool), values),
+                  refit_ambient(IntensityMatrix(values, values > 0, np.zeros(values.shape[1], bool), 0.0, None), b,
+                                lights, rows, values)):
+        assert np.all(empty.ambient == 0.0) and np.all(empty.share == 0.0)
+    assert np.isfinite(refit_ambient(matrix, b, lights, rows, values, rounds=0).share).all()

@@ -374,41 +374,53 @@ def _fixed_direction_steps(intensity: np.ndarray, normals: np.ndarray, ambient: 
     return ambient, lights
 
 
-#: The refit's steps run on an even subsample of at most this many fitted pixels; every pixel's albedo follows.
-REFIT_PIXELS = 20_000
+#: The refit's reduced system costs about P (1 + 3K)^2 products a step; its steps run on an even subsample of at most
+#: REFIT_BUDGET / (1 + 3K)^2 fitted pixels (between REFIT_MIN_PIXELS and REFIT_PIXELS: 19,992 at K = 16, 1,000 at
+#: K = 96); every pixel's albedo follows.
+REFIT_BUDGET, REFIT_MIN_PIXELS, REFIT_PIXELS = 48_000_000, 1_000, 20_000
 
 
 def refit_ambient(matrix: IntensityMatrix, b: np.ndarray, lights: np.ndarray, rows: np.ndarray,
-                  rank3_fit: np.ndarray, *, rounds: int = 4, spread: float = 2.5, floor: float = 0.02) -> AmbientFit:
+                  rank3_fit: np.ndarray, *, elsewhere: np.ndarray | None = None, rounds: int = 4,
+                  spread: float = 2.5, floor: float = 0.02) -> AmbientFit:
     """The ambient of ``matrix`` (P pixels) refitted in the resolved frame: the directions of the resolved
     pseudo-normals b [P, 3] stay fixed (only the ``rows`` [P] bool, the fitted pixels, are used) and ``lights``
     [3, K] give the first lit / shadowed classes; then I = albedo_p (ambient + [lit] n_p . l_k), one ambient for
     every image (a room light and the exposure stay while the moving light moves), by ``rounds`` of
-    :func:`_fixed_direction_steps` on at most :data:`REFIT_PIXELS` pixels, the values reclassified after each
-    (highlights left out). Why: the tied fit's albedo |b| carries the Lorentz ambiguity's n_z-dependent factor
-    (a boost trades the ambient against the lights' common component and tilts the normals), so the ambient image
-    it removes is misshapen where the normals tilt; with the directions fixed in the resolved frame, it is not.
-    ``rank3_fit`` [P, K] is the rank-3 product, for the comparison (:class:`AmbientFit`)."""
+    :func:`_fixed_direction_steps` on a subsample (:data:`REFIT_BUDGET`), the values reclassified after each
+    (highlights left out from then on), every pixel's albedo by least squares (at least 0). Why: the tied fit's
+    albedo |b| carries the Lorentz ambiguity's n_z-dependent factor (a boost trades the ambient against the
+    lights' common component and tilts the normals), so the ambient image it removes is misshapen where the
+    normals tilt; with the directions fixed in the resolved frame, it is not. ``elsewhere`` [P]: the ambient part
+    to keep at the pixels outside ``rows`` (the first fit's; None: none). ``rank3_fit`` [P, K] is the rank-3
+    product, for the comparison (:class:`AmbientFit`). Without rows or images: no ambient."""
     intensity, images = matrix.intensity, matrix.images
     readable = (matrix.usable if matrix.readable is None else matrix.readable) & images[None] & rows[:, None]
     b = np.where(np.isfinite(b), b, 0.0)
-    normals = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    size = np.linalg.norm(b, axis=1, keepdims=True)
+    normals = np.where(size > 1e-12, b / np.maximum(size, 1e-12), np.array([0.0, 0.0, 1.0]))
     direct = b @ lights
     kept, shadow = readable & (direct > 0), readable & (direct <= 0)
-    start = _image_coefficients(intensity, b, kept, shadow)
-    ambient, lights = float(np.median(start[0, images])) if images.any() else 0.0, start[1:] * images[None]
+    levels = np.zeros(intensity.shape[1])
     fitted = np.flatnonzero(rows)
-    part = fitted[np.unique(np.linspace(0, len(fitted) - 1, min(len(fitted), REFIT_PIXELS)).astype(int))] \
-        if len(fitted) else fitted
-    with one_blas_thread():  # small products (see _joint)
-        for _ in range(rounds):
-            ambient, lights = _fixed_direction_steps(intensity[part], normals[part], ambient, lights, kept[part],
-                                                     shadow[part])
-            lights = lights * images[None]
-            levels = np.where(images, ambient, 0.0)
-            albedo, _ = _albedo_under(intensity, normals, levels, lights, kept, shadow)
-            kept, shadow = _classify(intensity, readable, normals * albedo[:, None], levels, lights, spread, floor)
-    albedo, _ = _albedo_under(intensity, normals, levels, lights, kept, shadow)
+    if len(fitted) and images.any():
+        start = _image_coefficients(intensity, b, kept, shadow)
+        ambient, lights = float(np.median(start[0, images])), start[1:] * images[None]
+        count = min(REFIT_PIXELS, max(REFIT_MIN_PIXELS, REFIT_BUDGET // (1 + 3 * intensity.shape[1]) ** 2))
+        part = fitted[np.unique(np.linspace(0, len(fitted) - 1, min(len(fitted), count)).astype(int))]
+        with one_blas_thread():  # small products (see _joint)
+            for _ in range(rounds):
+                ambient, lights = _fixed_direction_steps(intensity[part], normals[part], ambient, lights,
+                                                         kept[part], shadow[part])
+                lights = lights * images[None]
+                levels = np.where(images, ambient, 0.0)
+                albedo, _ = _albedo_under(intensity, normals, levels, lights, kept, shadow)
+                kept, shadow = _classify(intensity, readable, normals * albedo[:, None], levels, lights, spread,
+                                         floor)
+    albedo = np.maximum(_albedo_under(intensity, normals, levels, lights, kept, shadow)[0], 0.0)
+    level = float(levels[images].mean()) if images.any() else 0.0
+    if elsewhere is not None and level > 0:
+        albedo = np.where(rows, albedo, np.maximum(elsewhere, 0.0) / level)
     return _summary(matrix, rank3_fit, normals * albedo[:, None], levels, lights, kept, shadow)
 
 

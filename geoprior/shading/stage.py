@@ -149,9 +149,11 @@ def _refit_pass(original: IntensityMatrix, ambient: AmbientFit, rank3_fit: np.nd
     """The ambient refitted under the ``first`` pass's resolved normals (:func:`.ambient.refit_ambient`) and the
     stage run again on the images less it, when the refit still finds an ambient light (:data:`AMBIENT_SHARE`);
     the second pass is taken when it is applied too. ``rank3_fit`` [P, K]: the rank-3 product. Returns (the
-    refit, (matrix, resolution) or None: keep the first, the record: share and share_first, used, reason, and
-    both passes' lambertian_residual and integrability_gap)."""
-    again = refit_ambient(original, first.b, first.lights, first.fitted, rank3_fit)
+    refit, (matrix, resolution) or None: keep the first, the record: share and share_first, used, reason, and,
+    when the second pass ran, both passes' lambertian_residual and integrability_gap). Pixels the first pass did
+    not fit keep its ambient."""
+    first_part = ambient.image * float(np.mean(ambient.ambient[original.images]))  # kept where nothing is refitted
+    again = refit_ambient(original, first.b, first.lights, first.fitted, rank3_fit, elsewhere=first_part)
     share = float(np.mean(again.share))
     record: dict[str, Any] = {"share": share, "share_first": float(np.mean(ambient.share)), "used": False}
     if share < AMBIENT_SHARE:
@@ -243,8 +245,8 @@ class UncalibratedResult(StageResult):
     not); statistics: the figures the decision read (see :func:`geoprior.shading.decide.decide`) and the fit's
     (inlier_fraction, depth_scale and depth_scale_from, gbr (mu, nu, lambda), highlight_error_deg, change_deg
     from the prior, images_used; rank, rank_reason, ambient_share [K], ambient [K] (lights' units, when applied),
-    ambient_photo; frame: the candidate frames' scores (:mod:`.frame`); light_direction_variation_deg,
-    light_strength_variation, near_light (:mod:`.near`))."""
+    ambient_photo, ambient_refit (:func:`uncalibrated_ps`); frame: the candidate frames' scores (:mod:`.frame`);
+    light_direction_variation_deg, light_strength_variation, near_light (:mod:`.near`))."""
 
     @property
     def depth_scale(self) -> float:
@@ -313,8 +315,8 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     at least :data:`AMBIENT_SHARE` of the images (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"``
     [K], ``"ambient"`` [K] in the lights' units), and then, once the first pass is resolved and would apply, the
     ambient refitted under its normals and the stage run again on the images less it (``"ambient_refit"``:
-    :func:`.ambient.refit_ambient`; None when rank 4 was asked for or not taken). ambient_photo [H, W, 3] /
-    [H, W]: a photograph with the moving light off, subtracted from every image first (same type and scale;
+    :func:`.ambient.refit_ambient`; None unless auto took rank 4 and the first pass would apply). ambient_photo
+    [H, W, 3] / [H, W]: a photograph with the moving light off, subtracted from every image first (same type and scale;
     where it or an image is clipped the value is left out); rank "auto" then still checks what ambient is left.
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
