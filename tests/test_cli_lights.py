@@ -110,3 +110,21 @@ def test_lights_are_part_of_a_results_identity(tmp_path: Path, capsys) -> None:
                                 "--lights", "object", "--json", tmp_path / "e.json")
     assert status == 0, stderr
     assert json.loads((tmp_path / "e.json").read_text())["mean_mae"] < 3.0
+
+
+def test_shading_detail_runs_without_lights_and_is_refused_with_them(tmp_path: Path, capsys) -> None:
+    """``--shading detail``: the network's frame with the stage's detail (result.json's outcome says so); with
+    ``--lights`` the calibrated stage knows the frame, so the pair is refused before anything is written."""
+    objects = tmp_path / "objects"
+    write_sphere_object(objects / "blob", num_images=6)
+    out = tmp_path / "out"
+    status, _, stderr = run_cli(capsys, "predict", objects, "-o", out, "--random-weights", *FAST,
+                                "--shading", "detail")
+    assert status == 0, stderr
+    shading = json.loads((out / "blob" / "result.json").read_text())["shading"]
+    assert shading["mode"] == "detail" and shading["outcome"] == "detail" and not shading["applied"]
+    refused = tmp_path / "refused"
+    status, _, stderr = run_cli(capsys, "predict", objects, "-o", refused, "--random-weights", *FAST,
+                                "--lights", "object", "--shading", "detail")
+    assert status == 1 and "--shading detail" in stderr and "--lights" in stderr
+    assert not refused.exists()

@@ -72,3 +72,21 @@ def test_auto_keeps_the_detail_of_a_refused_sound_fit_and_nothing_else(monkeypat
     assert (applied.outcome, detail.outcome, kept.outcome) == ("applied", "detail", "network")
     on = uncalibrated_ps(scene.images, scene.mask, prior, mode="on")
     assert on.applied and "detail" not in on.statistics
+
+
+def test_mode_detail_takes_the_detail_whatever_the_decision_says(monkeypatch):
+    """mode "detail" (``--shading detail``): the prior's frame with the fit's detail wherever something is fitted,
+    even where auto would apply the stage and where auto would keep the network (the fit refused as unsound)."""
+    scene = render_blob(size=64, num_lights=16, seed=0)
+    prior = np.where(scene.mask[..., None], unit(scene.normals * np.array([1, 1, 1.4])), 0).astype(np.float32)
+    asked = uncalibrated_ps(scene.images, scene.mask, prior, mode="detail")  # auto applies here
+    assert asked.outcome == "detail" and asked.statistics["detail"]["asked"]
+    assert asked.albedo is None and np.isnan(asked.lights).all() and "shading 'detail'" in asked.reason
+    assert _angle(asked.normals, scene.normals, scene.mask) < _angle(prior, scene.normals, scene.mask)
+    monkeypatch.setattr(stage, "decide", lambda stats: Decision(False, "kept the network: integrability gap 1.00"))
+    monkeypatch.setattr(stage, "detail_allowed", lambda stats: False)
+    assert uncalibrated_ps(scene.images, scene.mask, prior).outcome == "network"
+    unsound = uncalibrated_ps(scene.images, scene.mask, prior, mode="detail")
+    assert unsound.outcome == "detail" and np.allclose(unsound.normals, asked.normals)
+    with pytest.raises(ValueError, match="'detail'"):
+        uncalibrated_ps(scene.images, scene.mask, prior, mode="details")

@@ -126,8 +126,13 @@ def prepare_output(out: Path) -> Path:
 
 
 def shading_mode_of(args: argparse.Namespace) -> str:
-    """The uncalibrated stage's mode from ``--shading`` / ``--refine-shading`` (:func:`shading_mode`)."""
-    return shading_mode(getattr(args, "method", "geounips"), args.shading, getattr(args, "refine_shading", False))
+    """The uncalibrated stage's mode from ``--shading`` / ``--refine-shading`` (:func:`shading_mode`); "detail"
+    with ``--lights`` is a UsageError (calibrated lights fix the frame: the detail mode has nothing to keep)."""
+    mode = shading_mode(getattr(args, "method", "geounips"), args.shading, getattr(args, "refine_shading", False))
+    if mode == "detail" and getattr(args, "lights", None) is not None:
+        raise UsageError("--shading detail keeps the network's frame with the uncalibrated stage's detail; with "
+                         "--lights the calibrated stage knows the frame: use --shading auto or on")
+    return mode
 
 
 def progress(iterable, total: int, desc: str, proc: Process):
@@ -203,11 +208,13 @@ def model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None:
 
 def shading_option(parser: argparse.ArgumentParser) -> None:
     """``--shading auto|on|off``."""
-    parser.add_argument("--shading", choices=("auto", "on", "off"), default=None,
+    parser.add_argument("--shading", choices=("auto", "on", "detail", "off"), default=None,
                         help="uncalibrated photometric stereo on the network's normals, with no light information "
                              "(6+ images): auto (default) keeps its normals where the fit says the images support "
-                             "it (one distant light per image), on always, off never; result.json says what ran "
-                             "and why; albedo.png is written when it applied (see docs/demo_model.md)")
+                             "it (one distant light per image), on always, detail the network's frame with the "
+                             "fit's fine detail whatever the fit says (unchecked: for looking at), off never; "
+                             "result.json says what ran and why; albedo.png is written when it applied (see "
+                             "docs/demo_model.md)")
 
 
 

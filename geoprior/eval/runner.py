@@ -47,7 +47,7 @@ _logger = logging.getLogger(__name__)
 Method = Literal["geounips", "woodham", "vggt-depth", "moge-normal"]
 PRIOR_METHODS = ("vggt-depth", "moge-normal")
 ProtocolChoice = Literal["auto", "mask", "gt_valid"]
-ShadingChoice = Literal["auto", "on", "off"]
+ShadingChoice = Literal["auto", "on", "detail", "off"]
 #: Calibrated lights for a run: a file's (:func:`geoprior.io.lights.read_lights`) or each object's own ("object").
 Lights = LightSet | Literal["object"] | None
 
@@ -142,7 +142,8 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
     ``prior``: the :class:`~geoprior.eval.priors.PriorBaseline` of the "vggt-depth" / "moge-normal" methods.
     ``shading`` (GeoUniPS only; None: "auto"): the uncalibrated stage on GeoUniPS's normals
     (:func:`geoprior.shading.uncalibrated_ps`), "auto" where the fit says the images support it, "on" regardless,
-    "off" not at all; ``refine_shading=True`` means "on". ``result.refinement`` says what ran and why.
+    "detail" the network's frame with the fit's detail regardless, "off" not at all; ``refine_shading=True``
+    means "on". ``result.refinement`` says what ran and why.
     ``lights`` (GeoUniPS and Woodham): calibrated lights, matched to the object's images
     (:func:`geoprior.io.lights.lights_for_object`); with them the stage is the calibrated one
     (:func:`geoprior.shading.calibrated.calibrated_ps`) and Woodham uses them instead of the object's files.
@@ -155,6 +156,9 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
         if method not in ("geounips", "woodham"):
             raise ValueError(f"calibrated lights are used by 'geounips' (the calibrated stage) and 'woodham', not "
                              f"{method!r}")
+        if shading == "detail":
+            raise ValueError("shading 'detail' keeps the network's frame with the uncalibrated stage's detail; "
+                             "calibrated lights fix the frame: use 'auto' or 'on'")
         obj = lights_for_object(obj, lights)
         if method == "geounips" and shading == "off":
             _logger.warning("%s: lights given but shading 'off': the network's normals alone, the lights unused",
@@ -203,13 +207,13 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
 
 def shading_mode(method: str, shading: str | None, refine_shading: bool = False) -> str:
     """The stage's mode: ``refine_shading`` is "on"; None is "auto" for GeoUniPS ("off" for the others)."""
-    if shading not in (None, "auto", "on", "off"):
-        raise ValueError(f"unknown shading {shading!r}; expected 'auto', 'on' or 'off'")
+    if shading not in (None, "auto", "on", "detail", "off"):
+        raise ValueError(f"unknown shading {shading!r}; expected 'auto', 'on', 'detail' or 'off'")
     if refine_shading and shading not in (None, "on"):
         raise ValueError(f"refine_shading=True means shading='on', not {shading!r}")
     wanted = "on" if refine_shading else shading
     if method != "geounips":
-        if wanted in ("auto", "on"):
+        if wanted in ("auto", "on", "detail"):
             raise ValueError(f"the shading stage refines GeoUniPS normals, not {method!r}")
         return "off"
     return wanted or "auto"

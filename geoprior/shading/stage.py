@@ -295,36 +295,40 @@ def _albedo(images: np.ndarray, pixels: np.ndarray, normals: np.ndarray, lights:
 
 
 def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
-                    mode: Literal["auto", "on"] = "auto", depth_scale: Literal["prior", "highlights"] = "highlights",
+                    mode: Literal["auto", "on", "detail"] = "auto",
+                    depth_scale: Literal["prior", "highlights"] = "highlights",
                     max_highlight_error_deg: float = 3.0, dark: float = 0.02,
                     rank: Literal["auto", 3, 4] = "auto", ambient_photo: np.ndarray | None = None
                     ) -> UncalibratedResult:
     """Uncalibrated photometric stereo on ``images`` [K, H, W, 3] / [K, H, W] (linear, any type and scale) over
     ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
 
-    mode "on" applies whatever is fitted; "auto" applies it only when :func:`geoprior.shading.decide.decide` finds
-    the images explained by distant lights, and otherwise, when the fit is sound but its frame unsure
-    (:func:`geoprior.shading.detail.detail_allowed`), keeps the prior's low frequencies with the fit's detail
-    (``statistics["detail"]``; not applied: no albedo, no lights). Input the stage cannot use (fewer than
-    :data:`MIN_IMAGES` images, too few lit unsaturated values, fewer than :data:`MIN_PIXELS` pixels) returns the
-    prior with the reason; ValueError only for inconsistent shapes or an unknown mode. dark: values below this share
-    of their image's 99th percentile count as shadow. depth_scale "highlights": the highlights set the whole GBR map
-    when they agree with it within ``max_highlight_error_deg``, else the diffuse maxima set the depth scale;
-    "prior": the prior's GBR is kept. rank 3: one distant light per image; 4: plus an ambient light (albedo x
-    ambient_k added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4 when the ambient part is
-    at least :data:`AMBIENT_SHARE` of the images (``statistics["rank"]``, ``"rank_reason"``, ``"ambient_share"``
-    [K], ``"ambient"`` [K] in the lights' units), and then, once the first pass is resolved and would apply, the
-    ambient refitted under its normals and the stage run again on the images less it (``"ambient_refit"``:
-    :func:`.ambient.refit_ambient`; None unless auto took rank 4 and the first pass would apply). ambient_photo
-    [H, W, 3] / [H, W]: a photograph with the moving light off, subtracted from every image first (same type and scale;
-    where it or an image is clipped the value is left out); rank "auto" then still checks what ambient is left.
+    mode "on" applies whatever is fitted; "detail" keeps the prior's low frequencies with the fit's detail whenever
+    something is fitted (the frame left to the prior, whatever the decision says); "auto" applies it only when
+    :func:`geoprior.shading.decide.decide` finds the images explained by distant lights, and otherwise, when the fit
+    is sound but its frame unsure (:func:`geoprior.shading.detail.detail_allowed`), keeps the prior's low
+    frequencies with the fit's detail (``statistics["detail"]``; not applied: no albedo, no lights). Input the stage
+    cannot use (fewer than :data:`MIN_IMAGES` images, too few lit unsaturated values, fewer than :data:`MIN_PIXELS`
+    pixels) returns the prior with the reason; ValueError only for inconsistent shapes or an unknown mode. dark:
+    values below this share of their image's 99th percentile count as shadow. depth_scale "highlights": the
+    highlights set the whole GBR map when they agree with it within ``max_highlight_error_deg``, else the diffuse
+    maxima set the depth scale; "prior": the prior's GBR is kept. rank 3: one distant light per image; 4: plus an
+    ambient light (albedo x ambient_k added to image k, :mod:`.ambient`), removed before the rank-3 fit; "auto": 4
+    when the ambient part is at least :data:`AMBIENT_SHARE` of the images (``statistics["rank"]``,
+    ``"rank_reason"``, ``"ambient_share"`` [K], ``"ambient"`` [K] in the lights' units), and then, once the first
+    pass is resolved and would apply, the ambient refitted under its normals and the stage run again on the images
+    less it (``"ambient_refit"``: :func:`.ambient.refit_ambient`; None unless auto took rank 4 and the first pass
+    would apply). ambient_photo [H, W, 3] / [H, W]: a photograph with the moving light off, subtracted from every
+    image first (same type and scale; where it or an image is clipped the value is left out); rank "auto" then still
+    checks what ambient is left.
     """
     images, mask = np.asarray(images), np.asarray(mask, dtype=bool)
     prior = np.asarray(prior, dtype=np.float64)
     _check(images, mask, prior)
-    if mode not in ("auto", "on") or depth_scale not in ("prior", "highlights") or rank not in ("auto", 3, 4):
-        raise ValueError(f"mode must be 'auto' or 'on', depth_scale 'prior' or 'highlights' and rank 'auto', 3 or 4, "
-                         f"got {mode!r}, {depth_scale!r}, {rank!r}")
+    if mode not in ("auto", "on", "detail") or depth_scale not in ("prior", "highlights") \
+            or rank not in ("auto", 3, 4):
+        raise ValueError(f"mode must be 'auto', 'on' or 'detail', depth_scale 'prior' or 'highlights' and rank "
+                         f"'auto', 3 or 4, got {mode!r}, {depth_scale!r}, {rank!r}")
     num, height, width = images.shape[:3]
     valid, target = usable_prior(mask, prior)
     lights_none = np.full((num, 3), np.nan, np.float32)
@@ -366,14 +370,16 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
         return keep(best.reason, stats, best.fitted_map)
     fit, b, lights, normals, fitted, fitted_map = (best.fit, best.b, best.lights, best.normals, best.fitted,
                                                    best.fitted_map)
-    decision: Decision = decide(stats) if mode == "auto" else Decision(True, "applied: shading 'on'")
+    decision: Decision = decide(stats) if mode != "on" else Decision(True, "applied: shading 'on'")
     out = np.zeros((height, width, 3), np.float32)
     out[valid] = normals
-    if not decision.apply and detail_allowed(stats):  # a sound fit in an unsure frame: its detail on the network's
+    if mode == "detail" or (not decision.apply and detail_allowed(stats)):  # a sound fit in an unsure frame
         detailed, sigma = detail_on_prior(target, out, valid, fitted_map)
-        stats["detail"] = {"applied": True, "sigma_px": sigma}
+        stats["detail"] = {"applied": True, "sigma_px": sigma, "asked": mode == "detail"}
+        why = "the shading's detail asked for (shading 'detail'), the frame the prior's" if mode == "detail" \
+            else decision.reason
         return UncalibratedResult(detailed, valid, None, lights_none, fitted_map, False,
-                                  f"{decision.reason}; with the shading's detail (finer than {sigma:.1f} px)", stats)
+                                  f"{why}; with the shading's detail (finer than {sigma:.1f} px)", stats)
     if not decision.apply:
         return keep(decision.reason, stats, fitted_map)
     albedo = np.zeros((height, width, 3), np.float32)

@@ -35,7 +35,7 @@ the input SfMData, from the views of that pose, with no light calibration.
                          value="${GEOPRIOR_CHECKPOINT}"),
         desc.ChoiceParam(name="shading", label="Shading Stage",
                          description="auto: keep the uncalibrated shading stage where the images support it.",
-                         value="auto", values=["auto", "on", "off"], exclusive=True),
+                         value="auto", values=["auto", "on", "detail", "off"], exclusive=True),
         desc.IntParam(name="maxRes", label="Max Resolution", description="Longest side the network sees.",
                       value=1024, range=(64, 8192, 64)),
         desc.StringParam(name="device", label="Device", description="cuda, cuda:N, cpu or mps.", value="cuda"),
