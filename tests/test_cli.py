@@ -388,9 +388,10 @@ def read_mask_png(out: Path) -> np.ndarray:
     return cv2.imread(str(out / "blobPNG" / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
 
 
-def test_predict_refine_shading_needs_six_images(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("flags", [["--refine-shading"], ["--shading", "detail"]])
+def test_predict_refine_shading_needs_six_images(tmp_path: Path, capsys: pytest.CaptureFixture[str], flags) -> None:
     obj = write_sphere_object(tmp_path / "sphere.data", num_images=6)
-    status, _, stderr = run_cli(capsys, "predict", obj, "-o", tmp_path / "out", "--refine-shading",
+    status, _, stderr = run_cli(capsys, "predict", obj, "-o", tmp_path / "out", *flags,
                                 "--max-images", "4", *FAST, "--random-weights")
     assert status == 1 and "at least 6 images" in stderr
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -72,3 +72,25 @@ def test_the_node_runs_and_writes_what_it_declares(tmp_path: Path, capsys: pytes
             assert Path(outputs[name].replace("<POSE_ID>", pose_id)).is_file(), (name, pose_id)
     listed = json.loads(Path(outputs["outputSfmDataNormal"]).read_text())
     assert [Path(v["path"]).name for v in listed["views"]] == ["1000_normals_w.exr", "1001_normals_w.exr"]
+
+
+def test_the_nodes_choices_are_the_clis():
+    """Every ChoiceParam of the node that maps to a CLI option offers exactly that option's choices (a new
+    ``--shading`` mode reaches the node, or this fails)."""
+    import argparse
+
+    from geoprior.cli.common import shading_option
+
+    tree = ast.parse(NODE.read_text())
+    node = next(n for n in tree.body if isinstance(n, ast.ClassDef))
+    inputs = next(stmt.value for stmt in node.body if isinstance(stmt, ast.Assign)
+                  for t in stmt.targets if t.id == "inputs")
+    choices = {}
+    for call in inputs.elts:
+        kwargs = {k.arg: k.value for k in call.keywords}
+        if getattr(call.func, "attr", None) == "ChoiceParam":
+            choices[ast.literal_eval(kwargs["name"])] = ast.literal_eval(kwargs["values"])
+    parser = argparse.ArgumentParser()
+    shading_option(parser)
+    cli = next(action.choices for action in parser._actions if "--shading" in action.option_strings)
+    assert choices["shading"] == list(cli)

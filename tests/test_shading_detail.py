@@ -82,11 +82,13 @@ def test_mode_detail_takes_the_detail_whatever_the_decision_says(monkeypatch):
     asked = uncalibrated_ps(scene.images, scene.mask, prior, mode="detail")  # auto applies here
     assert asked.outcome == "detail" and asked.statistics["detail"]["asked"]
     assert asked.albedo is None and np.isnan(asked.lights).all() and "shading 'detail'" in asked.reason
+    assert "(auto: applied" in asked.reason  # what auto would have done, quoted
     assert _angle(asked.normals, scene.normals, scene.mask) < _angle(prior, scene.normals, scene.mask)
     monkeypatch.setattr(stage, "decide", lambda stats: Decision(False, "kept the network: integrability gap 1.00"))
     monkeypatch.setattr(stage, "detail_allowed", lambda stats: False)
     assert uncalibrated_ps(scene.images, scene.mask, prior).outcome == "network"
     unsound = uncalibrated_ps(scene.images, scene.mask, prior, mode="detail")
     assert unsound.outcome == "detail" and np.allclose(unsound.normals, asked.normals)
+    assert "(auto: kept the network: integrability gap 1.00)" in unsound.reason
     with pytest.raises(ValueError, match="'detail'"):
         uncalibrated_ps(scene.images, scene.mask, prior, mode="details")

@@ -207,12 +207,12 @@ def model_options(parser: argparse.ArgumentParser, *, multi_seed: bool) -> None:
 
 
 def shading_option(parser: argparse.ArgumentParser) -> None:
-    """``--shading auto|on|off``."""
+    """``--shading auto|on|detail|off``."""
     parser.add_argument("--shading", choices=("auto", "on", "detail", "off"), default=None,
                         help="uncalibrated photometric stereo on the network's normals, with no light information "
                              "(6+ images): auto (default) keeps its normals where the fit says the images support "
                              "it (one distant light per image), on always, detail the network's frame with the "
-                             "fit's fine detail whatever the fit says (unchecked: for looking at), off never; "
+                             "fit's fine detail wherever something is fitted (unchecked: for looking at), off never; "
                              "result.json says what ran and why; albedo.png is written when it applied (see "
                              "docs/demo_model.md)")
 

@@ -304,7 +304,8 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     ``mask`` [H, W] bool, resolved with ``prior`` [H, W, 3] normals (used where finite and non-zero).
 
     mode "on" applies whatever is fitted; "detail" keeps the prior's low frequencies with the fit's detail whenever
-    something is fitted (the frame left to the prior, whatever the decision says); "auto" applies it only when
+    something is fitted (the frame left to the prior, whatever the decision says; the ambient refit below runs only
+    where auto's decision would apply); "auto" applies it only when
     :func:`geoprior.shading.decide.decide` finds the images explained by distant lights, and otherwise, when the fit
     is sound but its frame unsure (:func:`geoprior.shading.detail.detail_allowed`), keeps the prior's low
     frequencies with the fit's detail (``statistics["detail"]``; not applied: no albedo, no lights). Input the stage
@@ -376,7 +377,7 @@ def uncalibrated_ps(images: np.ndarray, mask: np.ndarray, prior: np.ndarray, *,
     if mode == "detail" or (not decision.apply and detail_allowed(stats)):  # a sound fit in an unsure frame
         detailed, sigma = detail_on_prior(target, out, valid, fitted_map)
         stats["detail"] = {"applied": True, "sigma_px": sigma, "asked": mode == "detail"}
-        why = "the shading's detail asked for (shading 'detail'), the frame the prior's" if mode == "detail" \
+        why = f"shading 'detail' asked for, the frame the prior's (auto: {decision.reason})" if mode == "detail" \
             else decision.reason
         return UncalibratedResult(detailed, valid, None, lights_none, fitted_map, False,
                                   f"{why}; with the shading's detail (finer than {sigma:.1f} px)", stats)

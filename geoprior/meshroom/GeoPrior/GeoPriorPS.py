@@ -34,7 +34,8 @@ the input SfMData, from the views of that pose, with no light calibration.
                          description="GeoUniPS weights: 'geounips' (the official ones), a Hub repo or a file.",
                          value="${GEOPRIOR_CHECKPOINT}"),
         desc.ChoiceParam(name="shading", label="Shading Stage",
-                         description="auto: keep the uncalibrated shading stage where the images support it.",
+                         description="auto: keep the uncalibrated shading stage where the images support it; on: "
+                                     "always; detail: its fine detail on the network's frame; off: never.",
                          value="auto", values=["auto", "on", "detail", "off"], exclusive=True),
         desc.IntParam(name="maxRes", label="Max Resolution", description="Longest side the network sees.",
                       value=1024, range=(64, 8192, 64)),
