@@ -303,8 +303,9 @@ def test_predict_shading_stage_sharpens_the_shipped_model(tmp_path: Path, capsys
     maes, records = {}, {}
     for label, flag in (("off", ["--shading", "off"]), ("auto", []), ("on", ["--refine-shading"])):
         out = tmp_path / label
-        status, _, stderr = run_cli(capsys, "predict", folder, "-o", out, *flag)
+        status, stdout, stderr = run_cli(capsys, "predict", folder, "-o", out, *flag)
         assert status == 0, stderr
+        assert (", shading applied ->" in stdout) is (label != "off") and (", shading " in stdout) is (label != "off")
         records[label] = record = json.loads((out / "blobPNG" / "result.json").read_text())
         assert record["settings"]["shading"] == label and record["shading"]["mode"] == label
         maes[label] = record["mae_deg"]

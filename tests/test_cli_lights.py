@@ -118,9 +118,10 @@ def test_shading_detail_runs_without_lights_and_is_refused_with_them(tmp_path: P
     objects = tmp_path / "objects"
     write_sphere_object(objects / "blob", num_images=6)
     out = tmp_path / "out"
-    status, _, stderr = run_cli(capsys, "predict", objects, "-o", out, "--random-weights", *FAST,
-                                "--shading", "detail")
+    status, stdout, stderr = run_cli(capsys, "predict", objects, "-o", out, "--random-weights", *FAST,
+                                     "--shading", "detail")
     assert status == 0, stderr
+    assert "shading detail (shading 'detail' asked for" in stdout  # the object's line says what the stage did
     shading = json.loads((out / "blob" / "result.json").read_text())["shading"]
     assert shading["mode"] == "detail" and shading["outcome"] == "detail" and not shading["applied"]
     refused = tmp_path / "refused"

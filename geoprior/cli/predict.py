@@ -360,6 +360,15 @@ def _write_surface(folder: Path, obj: PSObject, result: Any, args: argparse.Name
     return {**surface.to_json(), "scheme": args.scheme, "outputs": names}
 
 
+def _shading_said(shading: dict[str, Any]) -> str:
+    """What the shading stage did, for the object's printed line: ", shading OUTCOME" and, unless it applied, why
+    ("" with the stage off)."""
+    if shading.get("mode", "off") == "off":
+        return ""
+    outcome = shading.get("outcome", "network")
+    return f", shading {outcome}" + ("" if outcome == "applied" else f" ({shading.get('reason', '')})")
+
+
 def _cmd_predict(args: argparse.Namespace) -> int:
     args.light_set = lights_of(args)  # read once, before any work
     few = args.max_images is not None and args.max_images < MIN_IMAGES and args.lights is None  # calibrated: 3
@@ -397,6 +406,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
             mae = record["mae_deg"]
             mae_text = f"MAE {mae:.2f} deg" if mae is not None else "no GT"
             what = "complete already, kept" if reused else f"{record['num_images']} images, {record['time_s']:.1f} s"
+            what += "" if reused else _shading_said(record.get("shading") or {})
             print(f"{record['object']}: {mae_text}, {what} -> {out / record['object']}")
             surface_error = (record.get("surface") or {}).get("error")
             if surface_error:  # the normals are written; only the surface part failed
