@@ -127,5 +127,9 @@ def test_shading_detail_runs_without_lights_and_is_refused_with_them(tmp_path: P
     refused = tmp_path / "refused"
     status, _, stderr = run_cli(capsys, "predict", objects, "-o", refused, "--random-weights", *FAST,
                                 "--lights", "object", "--shading", "detail")
-    assert status == 1 and "--shading detail" in stderr and "--lights" in stderr
+    assert status == 1 and "shading 'detail'" in stderr and "--lights" in stderr
     assert not refused.exists()
+    records = tmp_path / "eval.json"
+    status, _, stderr = run_cli(capsys, "eval", objects, "--method", "geounips", "--random-weights", *FAST,
+                                "--lights", "object", "--shading", "detail", "--json", records)
+    assert status == 1 and "shading 'detail'" in stderr and not records.exists()  # eval: the same rule, first

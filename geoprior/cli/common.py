@@ -126,13 +126,10 @@ def prepare_output(out: Path) -> Path:
 
 
 def shading_mode_of(args: argparse.Namespace) -> str:
-    """The uncalibrated stage's mode from ``--shading`` / ``--refine-shading`` (:func:`shading_mode`); "detail"
-    with ``--lights`` is a UsageError (calibrated lights fix the frame: the detail mode has nothing to keep)."""
-    mode = shading_mode(getattr(args, "method", "geounips"), args.shading, getattr(args, "refine_shading", False))
-    if mode == "detail" and getattr(args, "lights", None) is not None:
-        raise UsageError("--shading detail keeps the network's frame with the uncalibrated stage's detail; with "
-                         "--lights the calibrated stage knows the frame: use --shading auto or on")
-    return mode
+    """The uncalibrated stage's mode from ``--shading`` / ``--refine-shading`` and ``--lights``
+    (:func:`shading_mode`)."""
+    return shading_mode(getattr(args, "method", "geounips"), args.shading, getattr(args, "refine_shading", False),
+                        calibrated=getattr(args, "lights", None) is not None)
 
 
 def progress(iterable, total: int, desc: str, proc: Process):

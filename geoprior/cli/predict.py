@@ -372,8 +372,9 @@ def _shading_said(shading: dict[str, Any]) -> str:
 def _cmd_predict(args: argparse.Namespace) -> int:
     args.light_set = lights_of(args)  # read once, before any work
     few = args.max_images is not None and args.max_images < MIN_IMAGES and args.lights is None  # calibrated: 3
-    if shading_mode_of(args) in ("on", "detail") and few:
-        raise UsageError(f"--shading {shading_mode_of(args)} needs at least {MIN_IMAGES} images, got --max-images "
+    mode = shading_mode_of(args)
+    if mode in ("on", "detail") and few:
+        raise UsageError(f"--shading {mode} needs at least {MIN_IMAGES} images, got --max-images "
                          f"{args.max_images}")
     layout_frame(args.layout, args.frame)  # a frame the layout's tool cannot read is refused before anything runs
     objects, sfm = _find_inputs(args)

@@ -151,14 +151,11 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
     by the stage (the network sees the images as they are)."""
     start = time.perf_counter()
     prediction = refinement = None
-    shading = shading_mode(method, shading, refine_shading)
+    shading = shading_mode(method, shading, refine_shading, calibrated=lights is not None)
     if lights is not None:
         if method not in ("geounips", "woodham"):
             raise ValueError(f"calibrated lights are used by 'geounips' (the calibrated stage) and 'woodham', not "
                              f"{method!r}")
-        if shading == "detail":
-            raise ValueError("shading 'detail' keeps the network's frame with the uncalibrated stage's detail; "
-                             "calibrated lights fix the frame: use 'auto' or 'on'")
         obj = lights_for_object(obj, lights)
         if method == "geounips" and shading == "off":
             _logger.warning("%s: lights given but shading 'off': the network's normals alone, the lights unused",
@@ -205,8 +202,9 @@ def run_object(obj: PSObject, method: Method, *, predictor: Predictor | None = N
                         refinement, shading if method == "geounips" else None)
 
 
-def shading_mode(method: str, shading: str | None, refine_shading: bool = False) -> str:
-    """The stage's mode: ``refine_shading`` is "on"; None is "auto" for GeoUniPS ("off" for the others)."""
+def shading_mode(method: str, shading: str | None, refine_shading: bool = False, *, calibrated: bool = False) -> str:
+    """The stage's mode: ``refine_shading`` is "on"; None is "auto" for GeoUniPS ("off" for the others); "detail"
+    with ``calibrated`` lights is refused (they fix the frame: the detail mode has nothing to keep)."""
     if shading not in (None, "auto", "on", "detail", "off"):
         raise ValueError(f"unknown shading {shading!r}; expected 'auto', 'on', 'detail' or 'off'")
     if refine_shading and shading not in (None, "on"):
@@ -216,6 +214,9 @@ def shading_mode(method: str, shading: str | None, refine_shading: bool = False)
         if wanted in ("auto", "on", "detail"):
             raise ValueError(f"the shading stage refines GeoUniPS normals, not {method!r}")
         return "off"
+    if wanted == "detail" and calibrated:
+        raise ValueError("shading 'detail' keeps the network's frame with the uncalibrated stage's detail; calibrated "
+                         "lights (--lights) fix the frame: use shading 'auto' or 'on'")
     return wanted or "auto"
 
 

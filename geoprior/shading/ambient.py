@@ -375,7 +375,7 @@ def _fixed_direction_steps(intensity: np.ndarray, normals: np.ndarray, ambient: 
 
 
 #: The refit's reduced system costs about P (1 + 3K)^2 products a step; its steps run on an even subsample of at most
-#: REFIT_BUDGET / (1 + 3K)^2 fitted pixels (between REFIT_MIN_PIXELS and REFIT_PIXELS: 19,992 at K = 16, 1,000 at
+#: REFIT_BUDGET / (1 + 3K)^2 fitted pixels (between REFIT_MIN_PIXELS and REFIT_PIXELS: 19,991 at K = 16, 1,000 at
 #: K = 96); every pixel's albedo follows.
 REFIT_BUDGET, REFIT_MIN_PIXELS, REFIT_PIXELS = 48_000_000, 1_000, 20_000
 
